@@ -4,15 +4,19 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup setup-test demo test lint bench clean
 
 setup:
 	@PYTHON=$(PYTHON) bash tools/setup.sh $(VENV)
 
+# The tests also drive a real browser (tests/test_browser.py): Debian's chromium.
+setup-test:
+	@PYTHON=$(PYTHON) bash tools/setup.sh $(VENV) --browser
+
 demo: setup
 	$(BIN)/robomill demo -o $(OUT)
 
-test: setup
+test: setup-test
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
@@ -23,6 +27,9 @@ bench: setup
 	$(BIN)/python -m tests.benchmarks.cutsim --update-readme
 	$(BIN)/python -m tests.benchmarks.alignment --update-readme
 	$(BIN)/python -m tests.benchmarks.decompose --update-readme
+	$(BIN)/python -m tests.benchmarks.dynamics --update-readme
+	$(BIN)/python -m tests.benchmarks.ilc --update-readme
+	$(BIN)/python -m tests.benchmarks.ident --update-readme
 
 lint: setup
 	$(BIN)/ruff check .

@@ -116,11 +116,16 @@ def cutter_locations(
     overrun: float = 0.1,
     approach: float | None = None,
     reverse: bool = False,
+    leads_of: CutterLocations | None = None,
 ) -> CutterLocations:
     """CL poses along the axis surface at ``chord_tol`` (mm), plus one entry and one exit
     pose ``approach`` mm (default R + 2) off the part along the path tangent.
 
-    feed : mm/s; reverse : cut from u = 1 to u = 0 (to get down or up milling right).
+    feed : mm/s; reverse : cut from u = 1 to u = 0 (to get down or up milling right);
+    leads_of : the entry and exit of these CL poses instead, carried along with their
+    first and last cutting poses (a compensated path: the first-order continuation
+    multiplies the small change of the axis curves' end tangents by the approach
+    distance, and a few degrees of tilt swing the cutter into the part's corner).
     """
     if chord_tol <= 0 or feed <= 0:
         raise ValueError("chord_tol and feed must be positive")
@@ -153,10 +158,18 @@ def cutter_locations(
         raise RuntimeError(f"could not reach the chordal tolerance {chord_tol} mm")
     if reverse:
         u, tip, k = u[::-1], tip[::-1], k[::-1]
-    entry, exit_ = (
-        _lead(axis_surface, tip[i], k[i], u[i], sign, approach)
-        for i, sign in ((0, -1.0), (-1, 1.0))
-    )
+    if leads_of is None:
+        entry, exit_ = (
+            _lead(axis_surface, tip[i], k[i], u[i], sign, approach)
+            for i, sign in ((0, -1.0), (-1, 1.0))
+        )
+    else:
+        lt, la = leads_of.tip, leads_of.axis
+        # (new cutting pose, old lead, old cutting pose next to it): entry, then exit.
+        entry, exit_ = (
+            _carried(lt[j], la[j], lt[r], la[r], tip[i], k[i])
+            for i, j, r in ((0, 0, 1), (-1, -1, -2))
+        )
     tips = np.vstack([entry[0], tip, exit_[0]])
     axes = np.vstack([entry[1], k, exit_[1]])
     kind = np.full(len(tips), CUT, dtype=np.int8)
@@ -171,6 +184,16 @@ def cutter_locations(
         kind=kind,
         u=np.concatenate([[np.nan], u, [np.nan]]),
     )
+
+
+def _carried(lead_tip, lead_axis, ref_tip, ref_axis, tip, axis):
+    """The pose (lead_tip, lead_axis) moved rigidly as (ref_tip, ref_axis) moves to
+    (tip, axis): the smallest rotation taking ref_axis to axis, then the translation."""
+    c = float(np.dot(ref_axis, axis))
+    w = np.cross(ref_axis, axis)
+    W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    Rot = np.eye(3) + W + W @ W / (1.0 + c)  # Rodrigues for unit vectors (c > -1 here)
+    return tip + Rot @ (lead_tip - ref_tip), Rot @ lead_axis
 
 
 def _lead(axis_surface: RuledSurface, tip, k, u, sign, approach):

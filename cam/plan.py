@@ -116,11 +116,16 @@ def plan_tool_path(
     degree: int | None = None,
     knots: np.ndarray | None = None,
     targets: np.ndarray | None = None,
+    initial_axis: RuledSurface | None = None,
+    leads_of: CutterLocations | None = None,
 ) -> ToolPath:
     """Flank-milling path of ``part`` (see the module docstring): nominal by default, or
     fitted to ``targets`` (k, 3) part-frame points instead of the design grid (mirror
     points, for a compensated path). The envelope checks are always against the design
-    surface, so a compensated path shows the offset it deliberately makes."""
+    surface, so a compensated path shows the offset it deliberately makes. ``initial_axis``
+    starts the fit from a given axis surface (the path that was cut, for an incremental
+    compensation) instead of the design's offset rulings, and ``leads_of`` keeps the entry
+    and exit of those CL poses (see :func:`cam.cl.cutter_locations`)."""
     design = part.surface
     if not isinstance(design, RuledSurface):
         raise ToolPathError("flank-milling paths need a ruled design surface")
@@ -130,7 +135,11 @@ def plan_tool_path(
     found = check_design(design, R, L)
     for msg in found:
         warnings.warn(msg, ToolPathWarning, stacklevel=2)
-    initial = initial_axis_surface(design, R, part.cutting.tip_curve, degree, knots)
+    initial = (
+        initial_axis_surface(design, R, part.cutting.tip_curve, degree, knots)
+        if initial_axis is None
+        else initial_axis
+    )
     points = design_grid(design, *grid) if targets is None else np.asarray(targets, float)
     fit = fit_tool_axis_surface(points, R, initial, tol=tol, max_iter=max_iter)
     times["fit"] = time.perf_counter() - t0
@@ -149,6 +158,7 @@ def plan_tool_path(
             chord_tol=chord_tol,
             overrun=overrun,
             reverse=reverse,
+            leads_of=leads_of,
         )
 
     t0 = time.perf_counter()

@@ -2,8 +2,8 @@
 
 Every iteration machines a fresh blank of the part in the same world (same repeatable
 effects, new noise: the world's seed plus the iteration), measures it with the world's
-tracker, and adds the systematic field of what it measured to the compensation so far:
-the next targets are S - (e_1 + e_2 + ...) n. Figures are reported from both sides: the
+tracker, and moves the envelope of the path it cut by minus the systematic field it
+measured (:func:`compensation.mirror.compensate_path`). Figures are reported from both sides: the
 machined truth (the world's error field over the cut dexels) and the measurement.
 
 The non-repeatable floor is what no compensation from one measured part can remove:
@@ -142,14 +142,12 @@ def closed_loop(
     if floor_runs >= 2:
         say("non-repeatable floor")
         rms_machining = non_repeatable_floor(part, cell, world, program, floor_runs)
-    fields, its = [], []
+    path, its = nominal, []
     for k in range(iterations + 1):
         say(f"iteration {k}: cut and probe")
         sim = simulate(part, cell, world, program, seed=world.seed + k)
         m = measure(part, sim.points, max_patches=max_patches)
         st = sim.error_stats()
-        warn: tuple[str, ...] = ()
-        it_fields = [*fields, m.decomposition.field]
         its.append(
             Iteration(
                 k,
@@ -162,7 +160,7 @@ def closed_loop(
                 m.decomposition.patches,
                 sim.cut.error_at(FEATURE_POINTS),
                 m,
-                warn,
+                (),
             )
         )
         if k == iterations:
@@ -173,16 +171,13 @@ def closed_loop(
             its[-1] = _with_warnings(its[-1], ("the measured error rose: the loop stops",))
             break
         say(f"iteration {k}: compensate")
-        fields = it_fields
-
-        def total(u, v, fs=tuple(fields)):
-            return sum(f(u, v) for f in fs)
-
         ok = m.valid
         region = ((m.u[ok].min(), m.u[ok].max()), (m.v[ok].min(), m.v[ok].max()))
-        comp = compensate_path(part, total, nominal, region=region)
+        # Each cut's field moves the envelope of the path that was cut (see compensate_path).
+        comp = compensate_path(part, m.decomposition.field, path, region=region)
         its[-1] = _with_warnings(its[-1], comp.warnings)
-        cl = comp.path.cl
+        path = comp.path
+        cl = path.cl
         phi, q0 = same_configuration(nominal.cl, ik0, cl)
         program = build_program(cell, cl, solve_path(cell, cl.tip, cl.axis, phi=phi, q0=q0))
     last = its[-1].measurement

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cam.envelope import interpolate_poses, swept_distance
 from cam.part import Part
 from cam.plan import ToolPath, plan_tool_path
 from cam.toolpath import ToolPathWarning
@@ -26,10 +27,12 @@ __all__ = [
     "CompensatedPath",
     "CompensationWarning",
     "compensate_path",
+    "envelope_offset",
     "mirror_points",
 ]
 
-PAPER_RADIAL_DEPTH = (0.0, 0.5)  # mm: the compensation cuts of the paper (its Table 1)
+PAPER_RADIAL_DEPTH = (0.0, 0.5)
+# mm: the compensation cuts of the paper (its Table 1)
 
 Field = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -55,7 +58,7 @@ class CompensatedPath:
     (n,) on the check grid, mm: the stock allowance less the envelope's offset, what the
     compensated cutter takes off a fresh blank; predicted : (n,) mm, the error expected
     after the recut if the systematic error repeats: e_s plus the change of the envelope
-    against the nominal path, inside the fitted region (NaN beyond it); warnings : why the
+    against the path that was measured, inside the fitted region (NaN beyond it); warnings : why the
     result may not hold.
     """
 
@@ -83,40 +86,74 @@ class CompensatedPath:
         }
 
 
+def envelope_offset(path: ToolPath, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Signed offset (k,) mm of the cutter envelope of ``path`` from the design surface at
+    the parameters u, v : (k,), + where it leaves material (the envelope check's sign)."""
+    part = path.part
+    R, L = part.tool.radius, part.tool.flute_length
+    X = part.surface.evaluate(np.asarray(u, float), np.asarray(v, float))
+    t, a = interpolate_poses(path.cl.tip, path.cl.axis, L, float(np.sqrt(8 * R * 1e-4)))
+    return swept_distance(X, t, a, R, L)
+
+
 def compensate_path(
     part: Part,
     field: Field,
-    nominal: ToolPath | None = None,
+    previous: ToolPath | None = None,
     *,
     grid: tuple[int, int] = (20, 10),
     check_grid: tuple[int, int] = (40, 8),
     region: tuple[tuple[float, float], tuple[float, float]] | None = None,
     depth_range: tuple[float, float] = PAPER_RADIAL_DEPTH,
 ) -> CompensatedPath:
-    """Fit the cutter envelope to the mirror points of ``field`` on a ``grid`` (the
-    paper's 20 x 10) over ``region`` ((u0, u1), (v0, v1)) of the design surface: the
-    probed part of it, so that the field is not extrapolated (default: the whole domain).
-    Beyond the region the fitted ruled surface continues smoothly. ``nominal`` (the
-    uncompensated path, planned here when not given) is the reference of the predicted
-    error. Warns (:class:`CompensationWarning`) when the compensated radial depth leaves
-    ``depth_range`` (the paper's 0 to 0.5 mm) or the fit does not converge."""
+    """Move the envelope of ``previous`` (the path that was cut and measured; default the
+    nominal path, planned here) by -``field`` (that cut's systematic error) on a ``grid``
+    (the paper's 20 x 10) of the design surface. ``region`` ((u0, u1), (v0, v1)) is where
+    the field was measured (default: the whole domain); beyond it the field is held at
+    its value on the region's edge rather than extrapolated.
+
+    The targets are the envelope points of ``previous`` moved by the mirrored field,
+    S + (c - e_s) n with c the envelope's offset from S; the minimax fit starts from the
+    axis surface of ``previous`` and keeps its entry and exit. What the envelope could not
+    reach on the last path is then already in the measured field, so a second
+    compensation corrects the first one's fit error instead of adding its own (a fit of
+    S - (e_1 + e_2) n from scratch leaves the difference of two fit errors, tens of
+    micrometres on xiong2020-blade). Warns (:class:`CompensationWarning`) when the
+    compensated radial depth leaves ``depth_range`` (the paper's 0 to 0.5 mm) or the fit
+    does not converge."""
+    (du0, du1), (dv0, dv1) = part.surface.domain
     (u0, u1), (v0, v1) = part.surface.domain if region is None else region
-    U, V = np.meshgrid(np.linspace(u0, u1, grid[0]), np.linspace(v0, v1, grid[1]), indexing="ij")
-    targets = mirror_points(part.surface, field, U.ravel(), V.ravel())
+    U, V = np.meshgrid(
+        np.linspace(du0, du1, grid[0]), np.linspace(dv0, dv1, grid[1]), indexing="ij"
+    )
+    U, V = U.ravel(), V.ravel()
+    # Beyond the region the field is held at its edge value: targets over the whole surface
+    # keep the axis curves from drifting where nothing was measured.
+    Uf, Vf = np.clip(U, u0, u1), np.clip(V, v0, v1)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ToolPathWarning)
-        path = plan_tool_path(part, grid=grid, check_grid=check_grid, targets=targets)
-        if nominal is None:
-            nominal = plan_tool_path(part, grid=grid, check_grid=check_grid)
+        if previous is None:
+            previous = plan_tool_path(part, grid=grid, check_grid=check_grid)
+        c = envelope_offset(previous, U, V)
+        e = np.asarray(field(Uf, Vf), float) - c
+        targets = part.surface.evaluate(U, V) - e[:, None] * part.surface.normals(U, V)
+        path = plan_tool_path(
+            part,
+            grid=grid,
+            check_grid=check_grid,
+            targets=targets,
+            initial_axis=previous.fit.axis,
+            leads_of=previous.cl,
+        )
     found = [str(w.message) for w in caught if issubclass(w.category, ToolPathWarning)]
-    chk, nom = path.check, nominal.check
-    if chk.error.shape != nom.error.shape:
-        raise ValueError("the nominal path was checked on another grid")
+    chk, prev = path.check, previous.check
+    if chk.error.shape != prev.error.shape:
+        raise ValueError("the previous path was checked on another grid")
     Uc, Vc = np.meshgrid(chk.u, chk.v, indexing="ij")
     e_s = np.asarray(field(Uc.ravel(), Vc.ravel()), float)
     inside = (Uc.ravel() >= u0) & (Uc.ravel() <= u1) & (Vc.ravel() >= v0) & (Vc.ravel() <= v1)
     # Beyond the region the field is not known, so nothing is predicted there.
-    predicted = np.where(inside, e_s + (chk.error - nom.error), np.nan)
+    predicted = np.where(inside, e_s + (chk.error - prev.error), np.nan)
     radial = part.cutting.radial_depth - chk.error
     lo, hi = depth_range
     if radial.min() < lo - 1e-9 or radial.max() > hi + 1e-9:

@@ -136,9 +136,15 @@ def nominal_engagement(program, part) -> Engagement:
     )
 
 
-def execute(program, part, effects, *, iterations: int = 30, tol: float = 1e-7) -> Execution:
+def execute(
+    program, part, effects, *, iterations: int = 30, tol: float = 1e-7, arm=None
+) -> Execution:
     """Run ``program`` for ``part`` with ``effects`` (in the order given for tool-pose
-    effects). Raises ValueError for an effect of an unknown stage."""
+    effects). ``arm``: a model of the arm's own motion, called as arm(ctx) with the wrench
+    of this iteration in ctx and returning the tool poses T_part_tool (N, 4, 4) it reaches
+    (the dynamic model of :mod:`robotprog.dynamics`); tool-pose effects compose on them.
+    None: the nominal poses (a rigid, perfectly controlled arm). Raises ValueError for an
+    effect of an unknown stage."""
     T_nom = program.tcp_path()
     tip = T_nom[:, :3, 3]
     eng0 = nominal_engagement(program, part)
@@ -168,7 +174,8 @@ def execute(program, part, effects, *, iterations: int = 30, tol: float = 1e-7) 
         ctx = replace(ctx, engagement=replace(eng0, radial_depth=ae))
         W = sum((e.apply(ctx) for e in by_stage["cutting_force"]), np.zeros((len(tip), 6)))
         ctx = replace(ctx, wrench=W)
-        T_act = compose_poses(T_nom, [e.apply(ctx) for e in by_stage["tool_pose"]])
+        T_arm = T_nom if arm is None else arm(ctx)
+        T_act = compose_poses(T_arm, [e.apply(ctx) for e in by_stage["tool_pose"]])
         # The cutter moved towards the material at the middle of the contact cuts deeper.
         h = eng0.contact_height[:, None]
         c_nom = tip - h * T_nom[:, :3, 2]

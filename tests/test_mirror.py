@@ -61,6 +61,31 @@ def test_compensated_envelope_moves_by_minus_the_field():
         compensate_path(part, lambda u, v: np.full_like(u, -0.4), nominal)
 
 
+def test_compensation_is_relative_to_the_path_that_was_cut():
+    """A compensation moves the envelope of the path that was cut: a zero measured error
+    leaves a compensated path's envelope where it was (to the chordal tolerance), however
+    far it is from the design, and a second field adds to the first. The entry and exit
+    poses are carried along with the first and last cutting poses, not re-derived from the
+    axis curves' end tangents."""
+    part = load_part(XIONG)
+    nominal = plan_tool_path(part, check_grid=(40, 8))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CompensationWarning)
+        first = compensate_path(part, _field, nominal)
+        same = compensate_path(part, lambda u, v: np.zeros_like(u), first.path)
+        more = compensate_path(part, lambda u, v: np.full_like(u, 0.05), first.path)
+    c1, c0, c2 = first.path.check.error, same.path.check.error, more.path.check.error
+    assert np.abs(c0 - c1).max() < 0.002
+    np.testing.assert_allclose(c2 - c1, -0.05, atol=0.005)
+    for lead, ref in ((0, 1), (-1, -2)):
+        a, b = first.path.cl.axis, more.path.cl.axis
+        turn = np.arccos(np.clip(a[ref] @ b[ref], -1, 1))
+        assert np.arccos(np.clip(a[lead] @ b[lead], -1, 1)) <= turn + 1e-9
+        d_ref = more.path.cl.tip[ref] - first.path.cl.tip[ref]
+        d_lead = more.path.cl.tip[lead] - first.path.cl.tip[lead]
+        assert np.linalg.norm(d_lead - d_ref) <= turn * 50 + 1e-6  # lead <= 50 mm away
+
+
 def test_same_configuration_keeps_the_reference_rotation():
     part = load_part(XIONG)
     cell = load_cell(CELL)

@@ -1,10 +1,19 @@
 #!/usr/bin/env bash
 # robomill set-up: system libraries, then the virtual environment with the project and its
 # test extras. Idempotent: a second run only checks and returns. Called by `make`.
-#   tools/setup.sh VENV_DIR
+#   tools/setup.sh VENV_DIR [--browser]
+# --browser (make test) also needs Debian's chromium, which the browser tests drive
+# through Playwright (never `playwright install`: it downloads a browser of its own).
 set -euo pipefail
 venv=${1:-.venv}
 python=${PYTHON:-python3}
+browser=0
+for arg in "${@:2}"; do
+  case "$arg" in
+    --browser) browser=1 ;;
+    *) echo "robomill set-up: unknown argument $arg (usage: tools/setup.sh VENV_DIR [--browser])" >&2; exit 2 ;;
+  esac
+done
 
 # System libraries the Python wheels load at import time: "library-soname debian-package why".
 system_libs=(
@@ -22,11 +31,28 @@ have_lib() {
   return 1
 }
 
+# Programs, with --browser: "command debian-package why".
+system_cmds=()
+if [ "$browser" = 1 ]; then
+  system_cmds+=("chromium chromium the browser tests")
+fi
+
+have_cmd() {
+  command -v "$1" >/dev/null 2>&1 || [ -x "/usr/lib/$1/$1" ]
+}
+
 missing=()
 reasons=()
 for entry in "${system_libs[@]}"; do
   read -r soname pkg why <<<"$entry"
   if ! have_lib "$soname"; then
+    missing+=("$pkg")
+    reasons+=("$pkg for $why")
+  fi
+done
+for entry in ${system_cmds[@]+"${system_cmds[@]}"}; do
+  read -r cmd pkg why <<<"$entry"
+  if ! have_cmd "$cmd"; then
     missing+=("$pkg")
     reasons+=("$pkg for $why")
   fi
