@@ -27,6 +27,7 @@ bench: setup
 	$(BIN)/python -m tests.benchmarks.cutsim --update-readme
 	$(BIN)/python -m tests.benchmarks.alignment --update-readme
 	$(BIN)/python -m tests.benchmarks.decompose --update-readme
+	$(BIN)/python -m tests.benchmarks.compensate --update-readme
 	$(BIN)/python -m tests.benchmarks.dynamics --update-readme
 	$(BIN)/python -m tests.benchmarks.ilc --update-readme
 	$(BIN)/python -m tests.benchmarks.ident --update-readme

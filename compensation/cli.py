@@ -738,3 +738,8 @@ def demo(out_dir: Path, part: Path | None) -> None:
     _program(p, DEMO_CELL, tp.cl, out_dir / p.name)
     click.echo("")
     _run_loop(p, DEMO_CELL, DEFAULT_WORLD, 2, 4, out_dir / p.name / "loop")
+
+
+from compensation.track_cli import track as _track  # noqa: E402
+
+main.add_command(_track)

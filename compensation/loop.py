@@ -10,11 +10,17 @@ The non-repeatable floor is what no compensation from one measured part can remo
 
 - the machining noise: the nominal program cut under ``floor_runs`` different seeds; the
   spread of every dexel about its mean, scaled by sqrt(K / (K - 1)), gives its RMS;
+- the measured frame's error: the datum planes are probed with noise, so every measured
+  part sits in a slightly wrong frame; the rigid-motion part of measured minus true error
+  over the same ``floor_runs`` parts, less what the probing noise alone puts into six
+  fitted coordinates, gives its RMS at the surface (rms_frame; about 10 um on the default
+  world's blade). It is smooth, so the compensation mirrors it, and it changes with every
+  part;
 - the measurement noise carried into the compensation: a field of p coefficients fitted to
   n points with random sigma s has an RMS error of about s sqrt(p / n).
 
-floor (mean |e|) = sqrt(2 / pi) sqrt(rms_machining^2 + s^2 p / n), the mean absolute value
-of a normal error of that RMS.
+floor (mean |e|) = sqrt(2 / pi) sqrt(rms_machining^2 + rms_frame^2 + s^2 p / n), the mean
+absolute value of a normal error of that RMS.
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ __all__ = [
     "Iteration",
     "LoopResult",
     "closed_loop",
+    "frame_error_field",
     "non_repeatable_floor",
     "same_configuration",
     "write_loop",
@@ -103,19 +110,45 @@ def _systematic_z(m: Measurement) -> float:
     return float(moran_residuals(e - e.mean(), w, np.ones((e.size, 1))).z)
 
 
+def frame_error_field(part: Part, m: Measurement, truth: np.ndarray) -> np.ndarray:
+    """(k,) mm at the k valid points: the part of the measurement error (measured minus
+    true error, ``truth`` (n,) at all points) that a rigid error of the measured frame
+    explains, its least-squares projection on the six rigid-motion signatures
+    n . (v + w x c) = n . v + (c x n) . w of the ball centres c (part frame)."""
+    ok = m.valid
+    c = m.centres[ok]
+    n = part.surface.normals(m.u[ok], m.v[ok])
+    X = np.column_stack([n, np.cross(c, n)])
+    coef, *_ = np.linalg.lstsq(X, m.error[ok] - truth[ok], rcond=None)
+    return X @ coef
+
+
 def non_repeatable_floor(
     part: Part, cell: Cell, world: World, program, runs: int = 4, seed: int = 10_000
-) -> np.ndarray:
-    """RMS (mm) of the machining noise: ``program`` cut under ``runs`` seeds, the spread of
-    each dexel about its mean (scaled to an unbiased estimate), over the probed dexels."""
-    errs, cut = [], None
+) -> tuple[float, float]:
+    """(machining RMS, frame RMS), mm, from ``program`` cut and measured under ``runs``
+    seeds, over the probed dexels and points:
+
+    - the machining noise: the spread of each dexel about its mean (scaled to an unbiased
+      estimate);
+    - the measured frame's error: the rigid-motion part of measured minus true error at
+      the measured points (:func:`frame_error_field`), less what the probing noise alone
+      puts into six fitted coordinates (sigma^2 6 / k). A compensation mirrors it with the
+      field, since it is smooth, but it changes with every measured part.
+    """
+    errs, cut, frame = [], None, []
     for k in range(runs):
         sim = simulate(part, cell, world, program, seed=seed + k)
         errs.append(sim.cut.error)
         cut = sim.probed if cut is None else cut & sim.probed
+        m = measure(part, sim.points, max_patches=COMPENSATION_PATCHES)
+        truth = sim.cut.error_at(np.column_stack([m.u, m.v]))
+        f = frame_error_field(part, m, truth)
+        noise = m.decomposition.sigma**2 * 6 / f.size
+        frame.append(max(float(np.mean(f**2)) - noise, 0.0))
     E = np.array(errs)[:, cut]
     d = (E - E.mean(axis=0)) * np.sqrt(runs / (runs - 1))
-    return float(np.sqrt(np.mean(d**2)))
+    return float(np.sqrt(np.mean(d**2))), float(np.sqrt(np.mean(frame)))
 
 
 def closed_loop(
@@ -138,10 +171,10 @@ def closed_loop(
     nominal = plan_tool_path(part, check_grid=(40, 8))
     ik0 = solve_path(cell, nominal.cl.tip, nominal.cl.axis)
     program = build_program(cell, nominal.cl, ik0)
-    rms_machining = np.nan
+    rms_machining = rms_frame = np.nan
     if floor_runs >= 2:
         say("non-repeatable floor")
-        rms_machining = non_repeatable_floor(part, cell, world, program, floor_runs)
+        rms_machining, rms_frame = non_repeatable_floor(part, cell, world, program, floor_runs)
     path, its = nominal, []
     for k in range(iterations + 1):
         say(f"iteration {k}: cut and probe")
@@ -183,10 +216,11 @@ def closed_loop(
     last = its[-1].measurement
     s, n = last.decomposition.sigma, int(last.valid.sum())
     p = last.decomposition.history[-1].rank
-    rms = float(np.sqrt(rms_machining**2 + s**2 * p / n))
+    rms = float(np.sqrt(rms_machining**2 + rms_frame**2 + s**2 * p / n))
     floor = float(np.sqrt(2 / np.pi) * rms)
     parts = {
         "machining_rms_mm": rms_machining,
+        "frame_rms_mm": rms_frame,
         "estimation_rms_mm": float(s * np.sqrt(p / n)),
         "random_sigma_mm": s,
         "coefficients": p,

@@ -37,7 +37,9 @@ the wrist force/torque signal f, motor torques and the TCP error against the ref
 :func:`execute_dynamic` puts the model behind :func:`robotprog.execution.execute`: the same
 effects, the same deflection/engagement coupling, tool poses in the part frame for the cut
 simulation. :func:`modes` gives the closed-loop model's linearised modes at a
-configuration, :func:`excite` runs identification experiments.
+configuration, :func:`excite` runs identification experiments. An outer loop at the
+interpolation cycle (a laser tracker's online correction, :mod:`robotprog.tracking`) acts
+inside :func:`simulate` through its ``correction`` argument (:class:`ReferenceCorrection`).
 
 Units: rad, rad/s, N m and N m s/rad on the link side of the gears, kg m^2; Cartesian
 poses in mm in the robot's base frame; wrenches as force (N) and moment (N mm).
@@ -48,6 +50,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import cached_property
+from typing import Protocol
 
 import numpy as np
 import pinocchio as pin
@@ -56,11 +59,13 @@ from scipy.interpolate import CubicSpline
 from robotprog.execution import Execution, ExecutionContext, execute
 
 __all__ = [
+    "CycleSignals",
     "DriveParams",
     "DriveState",
     "DynamicExecution",
     "DynamicRun",
     "Modes",
+    "ReferenceCorrection",
     "closed_loop_matrix",
     "drive_params",
     "equilibrium",
@@ -522,6 +527,33 @@ def _assemble(
     )
 
 
+@dataclass(frozen=True, eq=False)
+class CycleSignals:
+    """What an outer loop sees at one interpolation cycle of :func:`simulate`: the servo
+    samples since its previous call, the current one last. t : (m,) s; q_ref : (m, n) the
+    uncorrected joint reference, rad; q_link : (m, n) arm-side joint angles (what a tracker
+    sees, through forward kinematics); q_motor : (m, n) resolver angles / gear ratio;
+    offset : (n,) rad, the correction in force up to now."""
+
+    t: np.ndarray
+    q_ref: np.ndarray
+    q_link: np.ndarray
+    q_motor: np.ndarray
+    offset: np.ndarray
+
+
+class ReferenceCorrection(Protocol):
+    """An online correction of the joint reference (an outer loop at the interpolation
+    cycle, e.g. a laser tracker's; :mod:`robotprog.tracking`). ``cycle`` : s, a multiple
+    of the servo period; called at t[0] and every ``cycle`` after with the
+    :class:`CycleSignals` of the cycle, it returns the additive joint-reference offset
+    (n,) rad that the motors' command carries from that servo sample until the next call."""
+
+    cycle: float
+
+    def __call__(self, signals: CycleSignals) -> np.ndarray: ...
+
+
 def simulate(
     robot,
     t: np.ndarray,
@@ -531,6 +563,7 @@ def simulate(
     wrench: WrenchInput = None,
     T_flange_tcp: np.ndarray | None = None,
     state0: DriveState | None = None,
+    correction: ReferenceCorrection | None = None,
 ) -> DynamicRun:
     """Run the joint reference q_ref (M, n) rad at times t (M,) s (the program's cycle) on
     the dynamic model, from ``state0`` (default: :func:`equilibrium` at q_ref[0] with the
@@ -543,6 +576,12 @@ def simulate(
     times t (interpolated linearly), or a callable f(t, q_link, qd_link) -> (6,) evaluated
     at every servo step (a load release, a force from the state). Held over each servo
     period, like the motor torques.
+
+    correction: an outer loop (:class:`ReferenceCorrection`) whose joint offset is added
+    to the motors' command, held over its cycle (the reference's velocity feed-forward
+    does not see it). The run's q_ref, T_tcp_ref and tcp_error stay those of the
+    uncorrected reference, so that they measure what the correction achieved. None: the
+    run is exactly the one without the argument.
     """
     p = params
     t = np.asarray(t, float)
@@ -597,10 +636,34 @@ def simulate(
     scale = d[:, None] / d[None, :] * dt
     kp, kv, ki = p.kp, p.kv, p.ki
     tau_ext = np.zeros(n)
+    if correction is not None:
+        every = round(correction.cycle / float(dt))
+        if every < 1 or abs(every * dt - correction.cycle) > 1e-6 * dt:
+            raise ValueError(
+                f"the correction's cycle {correction.cycle} s is not a multiple of the servo "
+                f"period {dt} s"
+            )
+        offset = np.zeros(n)
     for k in range(ts.size):
         th, w = x[2 * n : 3 * n], x[3 * n :]
+        c_k = cmd[k]
+        if correction is not None:
+            if k % every == 0:
+                X[k] = x
+                k0 = max(0, k - every + 1)
+                sig = CycleSignals(
+                    ts[k0 : k + 1],
+                    r[k0 : k + 1],
+                    X[k0 : k + 1, :n].copy(),
+                    X[k0 : k + 1, 2 * n : 3 * n].copy(),
+                    offset.copy(),
+                )
+                offset = np.asarray(correction(sig), float)
+                if offset.shape != (n,) or not np.all(np.isfinite(offset)):
+                    raise ValueError(f"the correction must return {n} finite joint offsets")
+            c_k = c_k + offset
         # Servo: P position loop, PI velocity loop, velocity feed-forward (resolver side).
-        e = kp * (cmd[k] - th) + ff[k] - w
+        e = kp * (c_k - th) + ff[k] - w
         z += e * dt
         u = kv * e + ki * z
         X[k], U[k] = x, u

@@ -150,3 +150,30 @@ def test_loop_cli_writes_the_iteration_table(tmp_path):
     assert (out / "loop.png").read_bytes()[:4] == b"\x89PNG"
     md = (out / "loop.md").read_text()
     assert md.count("\n| 0 |") == 1 and "![loop](loop.png)" in md and md.count("%") == 15
+
+
+def test_frame_error_field_recovers_an_injected_rigid_error():
+    """Known truth: errors = true error + the signature of a known small rigid motion of
+    the frame + white noise; the projection returns the rigid part to the noise's share."""
+    from dataclasses import replace
+
+    from compensation.loop import frame_error_field
+    from compensation.world import simulate
+    from metrology.report import measure
+
+    part = load_part(XIONG)
+    world = load_world(WORLD, part)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = simulate(part, load_cell(CELL), world)
+        m = measure(part, sim.points, max_patches=4)
+    truth = sim.cut.error_at(np.column_stack([m.u, m.v]))
+    n = part.surface.normals(m.u, m.v)
+    v, w = np.array([0.004, -0.006, 0.003]), np.array([2e-5, -1e-5, 3e-5])  # mm, rad
+    rigid = n @ v + np.einsum("ij,ij->i", np.cross(m.centres, n), np.tile(w, (len(n), 1)))
+    noise = np.random.default_rng(5).normal(0, 0.015, len(n))
+    got = frame_error_field(part, replace(m, error=truth + rigid + noise), truth)
+    want = rigid[m.valid]
+    # six coordinates fitted to ~170 points: the noise leaves about 0.015 sqrt(6/170) RMS
+    assert np.sqrt(np.mean((got - want) ** 2)) < 3 * 0.015 * np.sqrt(6 / want.size)
+    assert np.sqrt(np.mean(want**2)) > 0.005
