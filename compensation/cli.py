@@ -515,14 +515,21 @@ def simulate(part, cell_file, world_file, out_dir):
     show_default=True,
     help="Cuts of the nominal program under other seeds, for the non-repeatable floor.",
 )
+@click.option(
+    "--ilc",
+    type=click.Choice(["armside", "force", "norm-optimal", "els"]),
+    default=None,
+    help="Cut the nominal program's ILC-corrected version first (learned on the dynamic "
+    "model, 3 iterations).",
+)
 @_out_option(Path("out"), "Files go to OUT/<part name>/loop/.")
-def loop(part, cell_file, world_file, iterations, floor_runs, out_dir):
+def loop(part, cell_file, world_file, iterations, floor_runs, ilc, out_dir):
     """Closed loop in simulation: cut, probe, align, decompose, compensate, cut again."""
     p = load_part(part)
-    _run_loop(p, cell_file, world_file, iterations, floor_runs, out_dir / p.name / "loop")
+    _run_loop(p, cell_file, world_file, iterations, floor_runs, out_dir / p.name / "loop", ilc=ilc)
 
 
-def _run_loop(p: Part, cell_file, world_file, iterations, floor_runs, out: Path) -> None:
+def _run_loop(p: Part, cell_file, world_file, iterations, floor_runs, out: Path, ilc=None) -> None:
     """The closed loop of ``p``, its files in ``out`` and its table on the screen."""
     from compensation.loop import closed_loop, write_loop
     from compensation.world import load_world
@@ -530,6 +537,13 @@ def _run_loop(p: Part, cell_file, world_file, iterations, floor_runs, out: Path)
 
     cell = load_cell(cell_file)
     world = load_world(world_file, p)
+    program_fn = None
+    if ilc is not None:
+        from compensation.ilc_run import corrected_program
+
+        def program_fn(prog):
+            return corrected_program(p, prog, world, ilc)
+
     with click.progressbar(length=iterations + 2, label="closed loop") as bar:
 
         def progress(msg):
@@ -538,7 +552,15 @@ def _run_loop(p: Part, cell_file, world_file, iterations, floor_runs, out: Path)
 
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            res = closed_loop(p, cell, world, iterations, floor_runs=floor_runs, progress=progress)
+            res = closed_loop(
+                p,
+                cell,
+                world,
+                iterations,
+                floor_runs=floor_runs,
+                progress=progress,
+                program_fn=program_fn,
+            )
     files = write_loop(res, out)
     click.echo(f"closed loop on {p.name} in world {world.name} ({cell.robot.name})")
     click.echo("  it  mean|e| um  max|e| um  RMS um  measured mean um  Moran Z  patches")
@@ -743,3 +765,8 @@ def demo(out_dir: Path, part: Path | None) -> None:
 from compensation.track_cli import track as _track  # noqa: E402
 
 main.add_command(_track)
+
+
+from compensation.ilc_cli import ilc as _ilc  # noqa: E402
+
+main.add_command(_ilc)

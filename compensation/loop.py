@@ -160,17 +160,24 @@ def closed_loop(
     floor_runs: int = 4,
     max_patches: int = COMPENSATION_PATCHES,
     progress=None,
+    program_fn=None,
 ) -> LoopResult:
     """Run the loop: the nominal cut, then up to ``iterations`` compensated ones; it stops
     early when a compensated cut measures worse than the one before (``floor_runs``
     below 2 skip the floor, which is then NaN). The systematic
     field that is mirrored has at most ``max_patches`` patches (see
     :data:`COMPENSATION_PATCHES`). ``progress`` (callable taking a message) reports each
-    stage."""
+    stage. ``program_fn`` (RobotProgram -> RobotProgram) replaces the nominal program
+    before the first cut, e.g. by its ILC-corrected one
+    (:func:`compensation.ilc_run.corrected_program`); the compensated programs are built
+    from their paths as before, so it acts on the first cut and the floor only."""
     say = progress or (lambda _msg: None)
     nominal = plan_tool_path(part, check_grid=(40, 8))
     ik0 = solve_path(cell, nominal.cl.tip, nominal.cl.axis)
     program = build_program(cell, nominal.cl, ik0)
+    if program_fn is not None:
+        say("corrected program")
+        program = program_fn(program)
     rms_machining = rms_frame = np.nan
     if floor_runs >= 2:
         say("non-repeatable floor")

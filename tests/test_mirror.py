@@ -177,3 +177,25 @@ def test_frame_error_field_recovers_an_injected_rigid_error():
     # six coordinates fitted to ~170 points: the noise leaves about 0.015 sqrt(6/170) RMS
     assert np.sqrt(np.mean((got - want) ** 2)) < 3 * 0.015 * np.sqrt(6 / want.size)
     assert np.sqrt(np.mean(want**2)) > 0.005
+
+
+def test_loop_cuts_the_program_that_program_fn_returns():
+    """The hook for an ILC- or tracker-corrected program: the loop cuts what program_fn
+    returns. A 0.2 mrad turn of joint 1 moves the tool about 0.5 mm sideways at the KR 210's
+    reach, so the first cut's error must change by far more than the noise."""
+    part = load_part(XIONG)
+    cell, world = load_cell(CELL), load_world(WORLD, part)
+    seen = []
+
+    def turned(program):
+        seen.append(len(program))
+        dq = np.zeros((len(program), program.robot.nq))
+        dq[:, 0] = 2e-4
+        return program.with_joint_correction(dq)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = closed_loop(part, cell, world, iterations=0, floor_runs=0)
+        moved = closed_loop(part, cell, world, iterations=0, floor_runs=0, program_fn=turned)
+    assert len(seen) == 1
+    assert abs(moved.iterations[0].mean_abs - plain.iterations[0].mean_abs) > 0.05

@@ -1,0 +1,115 @@
+"""``robomill ilc``: offline ILC of a part's robot program on the dynamic robot model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from cam.errors import InputFileError
+
+__all__ = ["ilc", "program_head"]
+
+
+def program_head(program, duration: float | None):
+    """The program's first ``duration`` s (all of it for None)."""
+    from robotprog.program import RobotProgram
+
+    if duration is None or duration >= program.t[-1]:
+        return program
+    k = int(np.searchsorted(program.t, duration)) + 1
+    p = program
+    return RobotProgram(p.t[:k], p.q[:k], p.feed[:k], p.cl_index[:k], p.cell, p.cl)
+
+
+@click.command()
+@click.argument("part", type=click.Path(dir_okay=False, path_type=Path))
+@click.option(
+    "--cell",
+    "cell_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="Cell file (robot, placements, tool).",
+)
+@click.option(
+    "--world",
+    "world_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="World file (default: samples/worlds/default.toml).",
+)
+@click.option(
+    "--method",
+    type=click.Choice(["armside", "force", "norm-optimal", "els"]),
+    default="armside",
+    show_default=True,
+    help="ILC law (see compensation.ilc_run.run_method).",
+)
+@click.option("--iterations", type=click.IntRange(1, 30), default=3, show_default=True)
+@click.option("--q-cutoff", type=float, default=None, help="Q filter cut-off, Hz.")
+@click.option(
+    "--els-h", "h", type=float, default=1000.0, show_default=True, help="ELS regularisation h."
+)
+@click.option(
+    "--duration", type=float, default=None, help="Learn on the program's first seconds only."
+)
+@click.option(
+    "-o",
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("out"),
+    show_default=True,
+    help="Files go to OUT/<part name>/ilc-<method>/.",
+)
+def ilc(part, cell_file, world_file, method, iterations, q_cutoff, h, duration, out_dir):
+    """Offline ILC of the part's program on the dynamic robot model in a simulated world:
+    error per iteration, plots, and the corrected program files."""
+    from cam.part import load_part
+    from cam.plan import plan_tool_path
+    from compensation.cli import DEFAULT_WORLD
+    from compensation.ilc_run import ilc_setup, run_method, write_ilc
+    from compensation.world import load_world
+    from robotprog.cell import load_cell
+    from robotprog.ik import IKError, solve_path
+    from robotprog.program import build_program
+
+    p = load_part(part)
+    cell = load_cell(cell_file)
+    world = load_world(world_file or DEFAULT_WORLD, p)
+    cl = plan_tool_path(p, check_grid=(40, 8)).cl
+    try:
+        prog = build_program(cell, cl, solve_path(cell, cl.tip, cl.axis))
+    except IKError as exc:
+        raise InputFileError(cell_file, "", str(exc)) from None
+    prog = program_head(prog, duration)
+    setup = ilc_setup(prog, p, world)
+    stages = iterations + (3 if method in ("armside", "force") else 2)  # models, runs
+    with click.progressbar(length=stages, label=f"{method} ILC") as bar:
+        run = run_method(
+            setup,
+            method,
+            iterations,
+            q_cutoff_hz=q_cutoff,
+            h=h,
+            progress=lambda msg: bar.update(1),
+        )
+    out = out_dir / p.name / f"ilc-{method}"
+    files = write_ilc(run, out, p.name.replace("-", "_"))
+    unit = "rad" if method == "els" else "mm"
+    click.echo(
+        f"{method} ILC of {p.name} on {cell.robot.name} in world {world.name}: "
+        f"{len(prog)} samples, {prog.t[-1]:.2f} s"
+    )
+    click.echo(f"  it  measured RMS {unit}  max {unit}  per axis RMS  |  true RMS mm  max mm")
+    for row, hrec in zip(run.table(), run.result.history, strict=True):
+        axes = " ".join(f"{v:.3g}" for v in hrec.rms_axis)
+        click.echo(
+            f"  {hrec.iteration:2d}  {hrec.rms:.4g}  {hrec.max:.4g}  [{axes}]  |  "
+            f"{row['true_rms_mm']:.4f}  {row['true_max_mm']:.4f}"
+        )
+    click.echo(f"  {run.result.status}: {run.result.message}; kept iteration {run.result.best}")
+    for f in files:
+        if f.suffix != ".dat":
+            click.echo(f"  wrote           {f}")
