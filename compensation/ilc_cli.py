@@ -110,6 +110,12 @@ def ilc(part, cell_file, world_file, method, iterations, q_cutoff, h, duration, 
             f"{row['true_rms_mm']:.4f}  {row['true_max_mm']:.4f}"
         )
     click.echo(f"  {run.result.status}: {run.result.message}; kept iteration {run.result.best}")
+    conv = run.models.get("convergence_factor")
+    if conv:
+        click.echo(
+            f"  sigma_max(Q (I - L G)) on the identified model: {conv['sigma_max']:.4f} "
+            f"({'monotone' if conv['monotone'] else 'not shown monotone'})"
+        )
     for f in files:
         if f.suffix != ".dat":
             click.echo(f"  wrote           {f}")

@@ -580,6 +580,15 @@ def run_method(
             models["local_arx_fit_pct"] = fits.tolist()
             blocks = [ilclaw.interpolate_arx(local[i], weights) for i in range(3)]
             no = ilclaw.norm_optimal(blocks, V=1.0, W=weight)
+            # The monotone-convergence quantity on the identified model (the true plant is
+            # not known to the ILC): sigma_max(Q (I - L G^)), by Lanczos through the solves.
+            chk = ilclaw.convergence_factor(no, Q, method="lanczos")
+            models["convergence_factor"] = {
+                "sigma_max": chk.sigma,
+                "monotone": bool(chk.monotone),
+                "method": chk.method,
+                "message": chk.message,
+            }
             update = lambda u, e: no.update(u, e, Q)  # noqa: E731
             plant = lambda u: measured(cartesian_correction(prog, u, J)).y_arm  # noqa: E731
         else:

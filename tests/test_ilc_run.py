@@ -165,6 +165,10 @@ def test_norm_optimal_converges_with_q_above_the_first_elastic_mode(norm_optimal
     assert np.all(np.diff(above.true_rms) < 0), above.true_rms  # monotone
     assert np.all(np.diff(above.result.rms) < 0)
     assert above.true_max[-1] < 0.1, above.true_max
+    # sigma_max(Q (I - L G^)) on the identified model is reported; a mirror-padded Q has a
+    # norm slightly above 1 at the record's ends, so it need not be below 1 here.
+    conv = above.models["convergence_factor"]
+    assert conv["method"] == "lanczos" and 0.0 < conv["sigma_max"] < 1.5
     # Q below the resonance cannot learn the error near it: it stays higher.
     assert below.true_max[-1] > 0.1 and below.true_max[-1] > 3 * above.true_max[-1]
 
