@@ -20,7 +20,7 @@ test: setup-test
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
-bench: setup
+bench: setup-test
 	$(BIN)/python -m tests.benchmarks.distance --update-readme
 	$(BIN)/python -m tests.benchmarks.toolpath --update-readme
 	$(BIN)/python -m tests.benchmarks.ik --update-readme
@@ -31,6 +31,7 @@ bench: setup
 	$(BIN)/python -m tests.benchmarks.dynamics --update-readme
 	$(BIN)/python -m tests.benchmarks.ilc --update-readme
 	$(BIN)/python -m tests.benchmarks.ident --update-readme
+	$(BIN)/python -m tests.benchmarks.ui --update-readme
 
 lint: setup
 	$(BIN)/ruff check .

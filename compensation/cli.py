@@ -762,6 +762,10 @@ def demo(out_dir: Path, part: Path | None) -> None:
     _run_loop(p, DEMO_CELL, DEFAULT_WORLD, 2, 4, out_dir / p.name / "loop")
 
 
+from web.cli import ui as _ui  # noqa: E402  (the browser UI lives in web/)
+
+main.add_command(_ui)
+
 from compensation.track_cli import track as _track  # noqa: E402
 
 main.add_command(_track)

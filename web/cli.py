@@ -1,0 +1,91 @@
+"""``robomill ui``: the browser UI from the command line."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import click
+
+__all__ = ["ui"]
+
+_file = click.Path(dir_okay=False, path_type=Path)
+
+
+@click.command("ui")
+@click.option("--part", type=_file, default=None, help="Part file (default: the bundled sample).")
+@click.option("--cell", type=_file, default=None, help="Cell file (default: kr210-flank).")
+@click.option(
+    "--points",
+    type=_file,
+    default=None,
+    help="Measured point file (default: simulate one cut in the world and measure it).",
+)
+@click.option("--model", type=_file, default=None, help="Model file of the diagnosis.")
+@click.option(
+    "--world", type=_file, default=None, help="World file to simulate (default: default.toml)."
+)
+@click.option(
+    "--host",
+    default="127.0.0.1",
+    show_default=True,
+    help="Interface to bind; 0.0.0.0 opens the page to the network.",
+)
+@click.option(
+    "--port",
+    type=click.IntRange(0, 65535),
+    default=8080,
+    show_default=True,
+    help="Port (0: any free one; a busy one moves to the next free port).",
+)
+@click.option(
+    "--data-dir",
+    "data_dirs",
+    multiple=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Folder whose files the page offers (repeatable; default: samples/).",
+)
+@click.option(
+    "-o",
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("out"),
+    show_default=True,
+    help="Output folder: simulated points and exports (also offered in the page).",
+)
+def ui(part, cell, points, model, world, host, port, data_dirs, out_dir) -> None:
+    """Open the browser UI: the part, its measured errors, the model's diagnosis and the
+    compensation loop, in a page served on HOST:PORT."""
+    from web.app import start_ui
+
+    for p in (part, cell, points, model, world):
+        if p is not None and not p.is_file():
+            from cam.errors import InputFileError
+
+            raise InputFileError(p, "", "file not found")
+    app = start_ui(
+        part=part,
+        cell=cell,
+        points=points,
+        model=model,
+        world=world,
+        host=host,
+        port=port,
+        data_dirs=data_dirs,
+        out_dir=out_dir,
+    )
+    click.echo(f"robomill ui: {app.url}  (Ctrl+C stops it)")
+
+    def stop(signum, frame):
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, stop)  # a service manager's stop: close the port cleanly
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()

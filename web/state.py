@@ -1,0 +1,839 @@
+"""The state and the actions of robomill's browser UI, with no viser in them.
+
+:class:`Workspace` holds what the page shows (part, cell, world, measured points, their
+measurement, the user's model and its diagnosis, the compensation iterations) and offers
+the actions a user takes: load files chosen from the data folders, measure, diagnose,
+add or remove an effect of the model, run a compensation iteration, export. Every action
+catches bad input and failures into a readable :attr:`Workspace.error` instead of
+raising, so the page shows the file, line and problem and goes on. Long actions run one at
+a time on a worker thread (:meth:`Workspace.submit`); listeners get the names of the parts
+of the state that changed, so the viser layer re-renders only those. Several browser tabs
+share one workspace.
+
+Files are only ever chosen from the lists of :meth:`Workspace.choices` (the data folders'
+part, cell, point, model and world files, plus the files named on the command line); a
+name that is not listed is refused, never opened. Units: mm, s, rad, part frame.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import traceback
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from cam.errors import InputFileError
+
+__all__ = [
+    "KINDS",
+    "NONE",
+    "Iteration",
+    "Sources",
+    "Workspace",
+    "diagnosis_backend",
+    "is_points_file",
+    "list_data_files",
+]
+
+KINDS = ("part", "cell", "points", "model", "world")
+NONE = "(none)"  # the dropdown entry of an optional file left out
+_POINT_FOLDERS = {"points", "measured", "measurements", "scans"}
+_TABLES = (".csv", ".txt")
+_SCANS = (".pcd", ".xyz", ".xyzn", ".xyzrgb")
+_SKIP_DIRS = {"__pycache__", "node_modules", "krl", "rapid", "site-packages"}
+_MAX_FILES = 5000  # a data folder is a project folder, not a disk: stop listing beyond this
+_MAX_DEPTH = 5
+
+
+def is_points_file(path: Path) -> bool:
+    """Whether ``path`` is offered as measured points: a robomill point file (its first
+    line says so), a scan (PCD/XYZ), or a table or PLY inside a folder named points,
+    measured, measurements or scans."""
+    suffix = path.suffix.lower()
+    if suffix in _SCANS:
+        return True
+    in_folder = path.parent.name.lower() in _POINT_FOLDERS
+    if suffix == ".ply":
+        return in_folder
+    if suffix not in _TABLES:
+        return False
+    if in_folder:
+        return True
+    try:
+        with path.open("rb") as f:
+            return f.read(20).startswith(b"# robomill-points")
+    except OSError:
+        return False
+
+
+def _kind_of(path: Path) -> str | None:
+    name, parent, suffix = path.name.lower(), path.parent.name.lower(), path.suffix.lower()
+    if name == "part.toml":
+        return "part"
+    if suffix == ".toml":
+        for kind, folder in (("cell", "cells"), ("world", "worlds"), ("model", "models")):
+            if parent == folder or name.endswith(f"{kind}.toml"):
+                return kind
+        return None
+    return "points" if is_points_file(path) else None
+
+
+def list_data_files(dirs: Iterable[Path]) -> dict[str, list[Path]]:
+    """Files of every kind (:data:`KINDS`) under the folders ``dirs``, sorted; hidden
+    folders, caches and program exports are skipped, at most 5 levels deep."""
+    found: dict[str, list[Path]] = {k: [] for k in KINDS}
+    seen = 0
+    for root in dirs:
+        root = Path(root)
+        if not root.is_dir():
+            continue
+        for here, subdirs, files in os.walk(root):
+            depth = len(Path(here).relative_to(root).parts)
+            subdirs[:] = sorted(
+                d
+                for d in subdirs
+                if not d.startswith(".") and d not in _SKIP_DIRS and depth < _MAX_DEPTH
+            )
+            for name in sorted(files):
+                seen += 1
+                if seen > _MAX_FILES:
+                    break
+                p = Path(here) / name
+                kind = _kind_of(p)
+                if kind is not None and p.resolve() not in found[kind]:
+                    found[kind].append(p.resolve())
+    return {k: sorted(v) for k, v in found.items()}
+
+
+def diagnosis_backend():
+    """(module, None) with ``compensation.diagnose`` when it is installed, else (None, the
+    reason). Imported here, lazily, so the UI runs without it."""
+    try:
+        import compensation.diagnose as backend
+    except ModuleNotFoundError as exc:
+        if exc.name in ("compensation.diagnose",):
+            return None, "the diagnosis module (compensation.diagnose) is not installed yet"
+        return None, f"the diagnosis module could not be imported: {exc}"
+    except Exception as exc:  # a broken module must not stop the page
+        return None, f"the diagnosis module could not be imported: {type(exc).__name__}: {exc}"
+    return backend, None
+
+
+@dataclass(frozen=True)
+class Sources:
+    """The files the workspace works on (None: left out)."""
+
+    part: Path | None = None
+    cell: Path | None = None
+    points: Path | None = None
+    model: Path | None = None
+    world: Path | None = None
+
+
+@dataclass(frozen=True)
+class Iteration:
+    """One cut of the compensation loop as the page plots it; errors in mm (None where not
+    known: the truth exists only in a simulated world, the prediction only for a
+    compensated cut)."""
+
+    index: int
+    measured_mean_abs: float | None
+    measured_max_abs: float | None
+    truth_mean_abs: float | None = None
+    truth_max_abs: float | None = None
+    predicted_mean_abs: float | None = None
+    points_file: Path | None = None
+
+
+# What has to be redone when a source changes (:meth:`Workspace._update` keeps the order).
+_DOWNSTREAM = {
+    "part": {"part", "cell", "world", "program", "points", "measurement", "diagnosis"},
+    "cell": {"cell", "program", "points", "measurement", "diagnosis"},
+    "world": {"world", "points", "measurement", "diagnosis"},
+    "points": {"points", "measurement", "diagnosis"},
+    "model": {"model", "diagnosis"},
+}
+
+
+class _Failed(Exception):
+    """An action stopped on a problem already put into the workspace's error."""
+
+
+@dataclass
+class _Status:
+    text: str = "idle"
+    progress: float = 1.0
+    busy: bool = False
+    error: str | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+class Workspace:
+    """Application state and actions of the UI (see the module docstring).
+
+    data_dirs : folders whose files can be chosen; out_dir : where simulated points and
+    exports go (also listed); tolerance : mm, the band on the colour bar; diagnosis : the
+    diagnosis backend (an object with ``load_model`` and ``diagnose`` as in
+    ``compensation.diagnose``); None imports that module lazily when first needed;
+    background : run :meth:`submit` on a worker thread (False: at once, for tests).
+    """
+
+    def __init__(
+        self,
+        data_dirs: Sequence[str | Path],
+        out_dir: str | Path,
+        *,
+        tolerance: float = 0.05,
+        diagnosis=None,
+        background: bool = True,
+    ) -> None:
+        self.out_dir = Path(out_dir).resolve()
+        self.data_dirs = tuple(dict.fromkeys(Path(d).resolve() for d in (*data_dirs, out_dir)))
+        self.tolerance = float(tolerance)
+        self._backend = diagnosis
+        self._backend_reason: str | None = None
+        self._lock = threading.RLock()
+        self._listeners: list[Callable[[frozenset[str]], None]] = []
+        self._jobs: queue.SimpleQueue | None = None
+        if background:
+            # A daemon thread, not an executor: stopping the UI must not wait for a
+            # simulation half done (outputs are written atomically, nothing is left torn).
+            self._jobs = queue.SimpleQueue()
+            self._worker = threading.Thread(target=self._work, name="robomill-ui", daemon=True)
+            self._worker.start()
+        self._extra: dict[str, list[Path]] = {k: [] for k in KINDS}
+        self._files: dict[str, list[Path]] = {k: [] for k in KINDS}
+        self._status = _Status()
+        self.sources = Sources()
+        self.part = None
+        self.cell = None
+        self.world = None
+        self.nominal = None  # ToolPath of the nominal program
+        self.nominal_ik = None  # its PathIK
+        self.program = None  # RobotProgram that cut the measured part
+        self.points = None  # PointSet (tracker frame)
+        self.points_file: Path | None = None  # where the measured points are
+        self.simulation = None  # Simulation, when the points came from the world
+        self.measurement = None  # metrology.report.Measurement
+        self.model = None
+        self.diagnosis = None
+        self.effect_history: list[tuple[str, float]] = []  # (change, residual RMS mm)
+        self.iterations: list[Iteration] = []
+        self.pending = None  # (CompensatedPath, RobotProgram, PathIK) for the measured part
+        self.exported: list[Path] = []
+        self._fields: list = []  # systematic fields compensated so far (simulated loop)
+        self._nominal_cache: dict = {}
+        self.refresh_files()
+
+    # --- status and listeners --------------------------------------------------------
+
+    def subscribe(self, listener: Callable[[frozenset[str]], None]) -> None:
+        """Call ``listener(topics)`` after every change; topics name what changed: files,
+        part, cell, world, program, points, measurement, model, diagnosis, iterations,
+        export, status."""
+        self._listeners.append(listener)
+
+    def _notify(self, *topics: str) -> None:
+        t = frozenset(topics)
+        for fn in list(self._listeners):
+            try:
+                fn(t)
+            except Exception:  # a broken view must not break the state
+                traceback.print_exc()
+
+    @property
+    def status(self) -> str:
+        return self._status.text
+
+    @property
+    def progress(self) -> float:
+        """Fraction done of the running action (1 when idle)."""
+        return self._status.progress
+
+    @property
+    def busy(self) -> bool:
+        return self._status.busy
+
+    @property
+    def error(self) -> str | None:
+        """The last problem, readable (file, line and field for bad files), or None."""
+        return self._status.error
+
+    @property
+    def notes(self) -> tuple[str, ...]:
+        """Warnings of the last action (e.g. a compensated radial depth out of range)."""
+        return tuple(self._status.notes)
+
+    def say(self, text: str) -> None:
+        """Show ``text`` as the status (from outside an action)."""
+        self._say(text)
+
+    def _say(self, text: str, progress: float | None = None) -> None:
+        self._status.text = text
+        if progress is not None:
+            self._status.progress = float(np.clip(progress, 0.0, 1.0))
+        self._notify("status")
+
+    def _fail(self, message: str) -> None:
+        self._status.error = message
+        self._say(f"stopped: {message}")
+        raise _Failed(message)
+
+    @contextmanager
+    def _action(self, name: str):
+        """Run one action: busy while it runs, warnings into the notes, every failure into
+        :attr:`error` (never raised)."""
+        with self._lock:
+            self._status.busy, self._status.error = True, None
+            self._status.notes = []
+            self._say(name, 0.0)
+            try:
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
+                    yield
+                found = {str(w.message) for w in caught} | set(self._status.notes)
+                self._status.notes = sorted(found)
+                self._say("ready", 1.0)
+            except _Failed:
+                pass
+            except InputFileError as exc:
+                self._status.error = str(exc)
+                self._say(f"stopped: {exc}")
+            except Exception as exc:  # the page must show what happened, not die
+                self._status.error = f"{name}: {type(exc).__name__}: {exc}"
+                self._say(f"stopped: {self._status.error}")
+            finally:
+                self._status.busy = False
+                self._status.progress = 1.0
+                self._notify("status")
+
+    def submit(self, action: str, *args, **kwargs) -> Future:
+        """Run the action named ``action`` (a method of this class) on the worker thread,
+        after the ones already queued; returns its future (its result: the action's)."""
+        fn = getattr(self, action)
+        f: Future = Future()
+        if self._jobs is None:
+            f.set_result(fn(*args, **kwargs))
+            return f
+        self._status.busy = True
+        self._notify("status")
+        self._jobs.put((f, fn, args, kwargs))
+        return f
+
+    def _work(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            f, fn, args, kwargs = job
+            if not f.set_running_or_notify_cancel():
+                continue
+            try:
+                f.set_result(fn(*args, **kwargs))
+            except BaseException as exc:  # the actions catch their own; this is a bug
+                f.set_exception(exc)
+
+    def close(self, timeout: float | None = 5.0) -> None:
+        """Stop the worker thread after the running action, waiting at most ``timeout`` s
+        (None: as long as it takes); actions still queued are dropped."""
+        if self._jobs is None:
+            return
+        while True:  # cancel what has not started
+            try:
+                job = self._jobs.get_nowait()
+            except queue.Empty:
+                break
+            if job is not None:
+                job[0].cancel()
+        self._jobs.put(None)
+        self._worker.join(timeout)
+
+    # --- files -----------------------------------------------------------------------
+
+    def refresh_files(self) -> None:
+        """List the data folders again (new exports and simulated points appear)."""
+        found = list_data_files(self.data_dirs)
+        for k in KINDS:
+            found[k] = sorted(set(found[k]) | set(self._extra[k]))
+        self._files = found
+        self._notify("files")
+
+    def label(self, path: Path | None) -> str:
+        """How a file is named in the page: relative to the data folder holding it (with
+        that folder's name in front), else its full path."""
+        if path is None:
+            return NONE
+        for d in self.data_dirs:
+            try:
+                return str(Path(d.name) / Path(path).resolve().relative_to(d))
+            except ValueError:
+                continue
+        return str(path)
+
+    def choices(self, kind: str) -> list[str]:
+        """Names of the files of ``kind`` the page offers (:data:`NONE` first for the
+        optional kinds)."""
+        names = [self.label(p) for p in self._files[kind]]
+        return names if kind in ("part", "cell") else [NONE, *names]
+
+    def resolve(self, kind: str, name: str | Path | None) -> Path | None:
+        """The listed file called ``name`` (a name from :meth:`choices`, or a path that is in
+        the lists); InputFileError for anything else, so no typed path is ever opened."""
+        if name is None or name == NONE:
+            return None
+        if isinstance(name, Path):
+            p = name.resolve()
+            if p in self._files[kind]:
+                return p
+        else:
+            for p in self._files[kind]:
+                if self.label(p) == name:
+                    return p
+        raise InputFileError(str(name), "", f"not one of the {kind} files of the data folders")
+
+    def allow(self, kind: str, path: str | Path) -> Path:
+        """Add a file named on the command line to the ``kind`` list (it may lie outside the
+        data folders) and return its resolved path."""
+        p = Path(path).resolve()
+        if p not in self._extra[kind]:
+            self._extra[kind].append(p)
+        self.refresh_files()
+        return p
+
+    # --- actions ---------------------------------------------------------------------
+
+    def load(self, **names) -> bool:
+        """Choose files by kind (``part=``, ``cell=``, ``points=``, ``model=``,
+        ``world=``: names from :meth:`choices`, listed paths, or :data:`NONE`) and work out
+        what follows from them: the nominal path and robot program, the simulated cut
+        when no points are given but a world is, the measurement, the diagnosis. Only
+        what depends on a changed file is redone. Returns False (with :attr:`error` set)
+        on a problem."""
+        with self._action("loading"):
+            bad = set(names) - set(KINDS)
+            if bad:
+                self._fail(f"unknown file kind(s): {', '.join(sorted(bad))}")
+            new = {k: self.resolve(k, v) for k, v in names.items()}
+            changed = {k for k, p in new.items() if getattr(self.sources, k) != p}
+            self.sources = replace(self.sources, **new)
+            todo: set[str] = set()
+            for k in changed:
+                todo |= _DOWNSTREAM[k]
+            if "part" in todo or "cell" in todo or "world" in todo or "points" in todo:
+                self._reset_loop()
+            self._clear(todo)
+            try:
+                self._update(todo)
+            finally:  # on a problem too: what was cleared is no longer shown
+                self._notify(*todo, "iterations", "files")
+            return True
+        return False
+
+    def _clear(self, todo: set[str]) -> None:
+        """Forget what is to be redone, so that a failure leaves nothing stale behind."""
+        if "part" in todo:
+            self.part = None
+        if "cell" in todo:
+            self.cell = None
+        if "program" in todo:
+            self.nominal = self.nominal_ik = self.program = None
+        if "world" in todo:
+            self.world = None
+        if "points" in todo:
+            self.points = self.points_file = self.simulation = None
+        if "measurement" in todo:
+            self.measurement = None
+        if "model" in todo:
+            self.model = None
+        if "diagnosis" in todo:
+            self.diagnosis = None
+            self.effect_history = []
+
+    def _reset_loop(self) -> None:
+        self._fields, self.iterations, self.pending = [], [], None
+
+    def _update(self, todo: set[str]) -> None:
+        from cam.part import load_part
+
+        s = self.sources
+        if "part" in todo:
+            if s.part is None:
+                self._fail("choose a part file")
+            self._say("reading the part", 0.02)
+            self.part = load_part(s.part)
+            self._notify("part")
+        if "cell" in todo or "part" in todo:
+            self._load_cell()
+        if "world" in todo:
+            from compensation.world import load_world
+
+            self.world = None if s.world is None else load_world(s.world, self.part)
+            self._notify("world")
+        if "points" in todo:
+            self._get_points()
+        if "measurement" in todo:
+            self._measure()
+        if "model" in todo:
+            self._load_model()
+        if "diagnosis" in todo:
+            self._diagnose(restart=True)
+
+    def _load_cell(self) -> None:
+        from robotprog.cell import load_cell
+
+        if self.sources.cell is None:
+            self._fail("choose a cell file")
+        self._say("reading the cell", 0.05)
+        self.cell = load_cell(self.sources.cell)
+        self._notify("cell")
+        # The same files (same bytes on disk) give the same path: reselecting a part after
+        # a problem, or another point file, does not plan again.
+        key = tuple((str(p), p.stat().st_mtime_ns) for p in (self.sources.part, self.sources.cell))
+        if key not in self._nominal_cache:
+            self._nominal_cache.clear()  # one pair is enough to keep
+            self._nominal_cache[key] = self._plan_nominal()
+        self.nominal, self.nominal_ik, self.program = self._nominal_cache[key]
+        self._notify("program")
+
+    def _plan_nominal(self):
+        """(ToolPath, PathIK, RobotProgram) of the nominal path of the part in the cell."""
+        from cam.plan import plan_tool_path
+        from cam.toolpath import ToolPathError
+        from robotprog.ik import IKError, solve_path
+        from robotprog.program import build_program
+
+        self._say("planning the nominal tool path", 0.08)
+        try:
+            nominal = plan_tool_path(self.part, check_grid=(40, 8))
+        except ToolPathError as exc:
+            self._fail(f"{self.sources.part}: surface: {exc}")
+        self._say("solving the robot program", 0.15)
+        cl = nominal.cl
+        try:
+            ik = solve_path(self.cell, cl.tip, cl.axis)
+            program = build_program(self.cell, cl, ik)
+        except (IKError, ValueError) as exc:
+            self._fail(f"{self.sources.cell}: {exc}")
+        return nominal, ik, program
+
+    def _get_points(self) -> None:
+        from metrology.importers import load_points
+
+        if self.sources.points is not None:
+            self._say("reading the measured points", 0.3)
+            self.points = load_points(self.sources.points)
+            self.points_file = self.sources.points
+        elif self.world is not None:
+            self._simulate(self.program, 0)
+        self._notify("points")
+
+    def _simulate(self, program, k: int) -> None:
+        """Cut and probe a fresh blank with ``program`` in the world (seed + k, as the
+        closed loop does) and write its points into the output folder."""
+        from compensation.world import simulate
+        from metrology.points import write_points
+        from robotprog.ik import IKError
+
+        self._say(f"simulating cut {k} in world {self.world.name} (a few seconds)", 0.35)
+        try:
+            sim = simulate(self.part, self.cell, self.world, program, seed=self.world.seed + k)
+        except IKError as exc:
+            self._fail(f"{self.sources.cell}: {exc}")
+        except ValueError as exc:  # an effect that cannot act in this cell
+            self._fail(f"{self.sources.world}: {exc}")
+        folder = self.out_dir / self.part.name / "ui" / (f"iteration_{k}" if k else "")
+        self.points_file = write_points(folder / "points.csv", sim.points)
+        self.simulation, self.points = sim, sim.points
+        self.refresh_files()
+
+    def _measure(self) -> None:
+        from compensation.loop import COMPENSATION_PATCHES
+        from metrology.report import measure
+
+        self.measurement = None
+        if self.points is None:
+            self._notify("measurement")
+            return
+        self._say("aligning and decomposing the measured points", 0.75)
+        try:
+            # At most the loop's 2 x 2 patches: the field that is mirrored (see
+            # compensation.loop.COMPENSATION_PATCHES).
+            self.measurement = measure(self.part, self.points, max_patches=COMPENSATION_PATCHES)
+        except ValueError as exc:
+            self._fail(f"{self.points_file}: {exc}")
+        if not self.iterations:
+            self.iterations = [self._iteration(0)]
+        self._notify("measurement", "iterations")
+
+    def _iteration(self, k: int, predicted: float | None = None) -> Iteration:
+        m = self.measurement
+        e = np.abs(m.error[m.valid])
+        truth = self.simulation.error_stats() if self.simulation is not None else None
+        return Iteration(
+            k,
+            float(e.mean()),
+            float(e.max()),
+            truth["mean_abs_mm"] if truth else None,
+            truth["max_abs_mm"] if truth else None,
+            predicted,
+            self.points_file,
+        )
+
+    def _get_backend(self):
+        if self._backend is None and self._backend_reason is None:
+            self._backend, self._backend_reason = diagnosis_backend()
+        return self._backend
+
+    @property
+    def diagnosis_available(self) -> tuple[bool, str | None]:
+        """(whether a diagnosis backend is there, why not)."""
+        return self._get_backend() is not None, self._backend_reason
+
+    def _load_model(self) -> None:
+        self.model = None
+        if self.sources.model is not None:
+            backend = self._get_backend()
+            if backend is None:
+                self._fail(self._backend_reason or "no diagnosis module")
+            self._say("reading the model", 0.8)
+            self.model = backend.load_model(self.sources.model)
+        self._notify("model")
+
+    def _progress(self, *args) -> None:
+        """Progress callback for the diagnosis: messages (str) and fractions (0..1)."""
+        for a in args:
+            if isinstance(a, str):
+                self._status.text = f"diagnosing: {a}"
+            elif isinstance(a, int | float) and 0 <= a <= 1:
+                self._status.progress = 0.85 + 0.15 * float(a)
+        self._notify("status")
+
+    def _diagnose(self, restart: bool, change: str | None = None) -> None:
+        self.diagnosis = None
+        if self.model is None or self.points is None or self.measurement is None:
+            if restart:
+                self.effect_history = []
+            self._notify("diagnosis")
+            return
+        self._say("diagnosing the model against the measurement", 0.85)
+        backend = self._get_backend()
+        d = backend.diagnose(
+            self.part,
+            self.cell,
+            self.points,
+            self.model,
+            progress=self._progress,
+            **self._diagnosis_extras(backend),
+        )
+        self.diagnosis = d
+        label = "model: " + (", ".join(self.model.effects) or "no effects")
+        if restart or not self.effect_history:
+            self.effect_history = [(label, float(d.rms))]
+        else:
+            self.effect_history = [*self.effect_history, (change or label, float(d.rms))]
+        self._notify("model", "diagnosis")
+
+    def _diagnosis_extras(self, backend) -> dict:
+        """What this workspace knows and the backend's ``diagnose`` can take beyond the
+        interface: the program that cut the part (a compensated one after an iteration)
+        and the measurement already made."""
+        import inspect
+
+        try:
+            params = inspect.signature(backend.diagnose).parameters
+        except (TypeError, ValueError):
+            return {}
+        known = {"program": self.program, "measurement": self.measurement}
+        return {k: v for k, v in known.items() if k in params and v is not None}
+
+    def diagnose(self) -> bool:
+        """Diagnose the current model against the measurement again."""
+        with self._action("diagnosing"):
+            self._diagnose(restart=True)
+            return True
+        return False
+
+    def add_effect(self, name: str) -> bool:
+        """Add the candidate effect ``name`` to the model, refit and update the maps; the
+        residual RMS gets a new point."""
+        with self._action(f"adding {name}"):
+            if self.model is None:
+                self._fail("load a model first")
+            if name in self.model.effects:
+                self._fail(f"{name} is already in the model")
+            self.model = self.model.with_effect(name)
+            self._diagnose(restart=False, change=f"+ {name}")
+            return True
+        return False
+
+    def remove_effect(self, name: str) -> bool:
+        """Remove the effect ``name`` from the model, refit and update the maps."""
+        with self._action(f"removing {name}"):
+            if self.model is None or name not in self.model.effects:
+                self._fail(f"{name} is not in the model")
+            self.model = self.model.without_effect(name)
+            self._diagnose(restart=False, change=f"- {name}")
+            return True
+        return False
+
+    def _plan_compensation(self):
+        """The compensated path and program for the measured part: the mirror of the
+        systematic fields so far plus the measured one (over the probed region), cut in
+        the nominal path's arm configuration, as the closed loop does."""
+        from compensation.loop import same_configuration
+        from compensation.mirror import compensate_path
+        from robotprog.ik import IKError, solve_path
+        from robotprog.program import build_program
+
+        if self.pending is not None:
+            return self.pending
+        m = self.measurement
+        if m is None:
+            self._fail("measure a part first")
+        fields = (*self._fields, m.decomposition.field)
+
+        def total(u, v):
+            return sum(f(u, v) for f in fields)
+
+        ok = m.valid
+        region = ((m.u[ok].min(), m.u[ok].max()), (m.v[ok].min(), m.v[ok].max()))
+        self._say("fitting the compensated tool path", 0.2)
+        comp = compensate_path(self.part, total, self.nominal, region=region)
+        cl = comp.path.cl
+        phi, q0 = same_configuration(self.nominal.cl, self.nominal_ik, cl)
+        self._say("solving the compensated robot program", 0.4)
+        try:
+            sol = solve_path(self.cell, cl.tip, cl.axis, phi=phi, q0=q0)
+            program = build_program(self.cell, cl, sol)
+        except (IKError, ValueError) as exc:
+            self._fail(f"{self.sources.cell}: compensated path: {exc}")
+        self.pending = (comp, program, sol)
+        return self.pending
+
+    def compensate(self) -> bool:
+        """One compensation iteration. In a simulated world: compensate, cut a fresh blank
+        with the compensated program, measure it and diagnose again (the loop of
+        ``robomill loop``, one step at a time). With measured points only: the compensated
+        program and its predicted error (export it, cut, and load the new points)."""
+        with self._action("compensating"):
+            if self.measurement is None:
+                self._fail("measure a part first")
+            # Recut in the world only when the world cut the measured part too.
+            simulated = self.simulation is not None and self.world is not None
+            if not simulated and self.iterations and self.iterations[-1].measured_mean_abs is None:
+                self._fail(
+                    "a further iteration needs a measurement of the recut part: export the "
+                    "program, cut and probe, and load the new point file"
+                )
+            comp, program, _ = self._plan_compensation()
+            predicted = float(np.nanmean(np.abs(comp.predicted)))
+            k = len(self.iterations)
+            if not simulated:
+                self.iterations = [
+                    *self.iterations,
+                    Iteration(k, None, None, None, None, predicted),
+                ]
+                self._notify("iterations")
+                return True
+            self._fields = [*self._fields, self.measurement.decomposition.field]
+            self.program, self.pending = program, None
+            self._notify("program")
+            self._simulate(program, k)
+            self._notify("points")
+            self._measure()
+            self.iterations = [*self.iterations, self._iteration(k, predicted)]
+            prev = self.iterations[-2].measured_mean_abs
+            if prev is not None and self.iterations[-1].measured_mean_abs > prev:
+                self._status.notes.append(
+                    "the measured error rose: a further iteration would mirror mostly what does "
+                    "not repeat"
+                )
+            self._notify("iterations")
+            self._diagnose(restart=True)
+            return True
+        return False
+
+    def export(self) -> list[Path]:
+        """Write the compensated program (CL, joints CSV, KRL, RAPID, reachability report)
+        and the reports (measurement, compensation) into OUT/<part>/ui-export/; returns
+        the files (empty on a problem)."""
+        with self._action("exporting"):
+            from cam.cl import write_cl
+            from compensation.report import write_part_report
+            from metrology.report import write_measure_report
+            from robotprog.export import write_joint_csv, write_krl, write_rapid
+            from robotprog.report import write_program_report
+
+            if self.measurement is None:
+                self._fail("measure a part first")
+            comp, program, sol = self._plan_compensation()
+            self._say("writing the program and the reports", 0.7)
+            out = self.out_dir / self.part.name / "ui-export"
+            name = self.part.name.replace("-", "_")
+            source = self.label(self.points_file) if self.points_file else "simulated"
+            files = write_measure_report(self.part, self.measurement, out, self.tolerance)
+            files.append(
+                write_cl(out / "compensated_cl.csv", comp.path.cl, {"compensated": source})
+            )
+            files.append(write_joint_csv(out / "joints.csv", program))
+            files += write_krl(out / "krl", program, name, 2000)
+            files.append(write_rapid(out / "rapid" / f"{name}.mod", program, name, 2000))
+            files += write_program_report(out, program, sol)
+            files += write_part_report(out, self.part, self.measurement, comp, source)
+            files.append(self._write_iterations(out))
+            self.exported = files
+            self.refresh_files()
+            self._notify("export")
+            return files
+        return []
+
+    def _write_iterations(self, out: Path) -> Path:
+        from cam import atomic
+
+        def mm(x):
+            return "" if x is None else f"{x:.6f}"
+
+        rows = [
+            "iteration,measured_mean_abs_mm,measured_max_abs_mm,truth_mean_abs_mm,"
+            "truth_max_abs_mm,predicted_mean_abs_mm"
+        ]
+        for it in self.iterations:
+            rows.append(
+                f"{it.index},{mm(it.measured_mean_abs)},{mm(it.measured_max_abs)},"
+                f"{mm(it.truth_mean_abs)},{mm(it.truth_max_abs)},{mm(it.predicted_mean_abs)}"
+            )
+        return atomic.write_text(out / "iterations.csv", "\n".join(rows) + "\n")
+
+    def set_tolerance(self, tolerance: float) -> None:
+        """The tolerance band (mm) of the colour bar and the exported plots."""
+        if not (np.isfinite(tolerance) and tolerance > 0):
+            self._status.error = f"the tolerance must be a positive length, got {tolerance}"
+            self._notify("status")
+            return
+        self.tolerance = float(tolerance)
+        self._notify("tolerance")
+
+    # --- what the maps show ----------------------------------------------------------
+
+    def maps(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """The signed error maps at the measured points: name -> (uv (n, 2), values (n,)
+        mm). "measured" and "systematic" from the measurement; "predicted" and
+        "residual" from the diagnosis when there is one."""
+        out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        m = self.measurement
+        if m is not None:
+            ok = m.valid
+            uv = np.column_stack([m.u[ok], m.v[ok]])
+            out["measured"] = (uv, m.error[ok])
+            out["systematic"] = (uv, m.decomposition.systematic)
+        d = self.diagnosis
+        if d is not None:
+            uv = np.asarray(d.uv, float)
+            out["predicted"] = (uv, np.asarray(d.predicted, float))
+            out["residual"] = (uv, np.asarray(d.residual, float))
+        return out
