@@ -30,6 +30,8 @@ SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 DEMO_PART = SAMPLES / "xiong2020-blade" / "part.toml"
 DEMO_CELL = SAMPLES / "cells" / "kr210-flank.toml"
 DEFAULT_WORLD = SAMPLES / "worlds" / "default.toml"
+# The demo's diagnosis: the nominal model's cell with one effect hidden from it.
+DEMO_DIAGNOSIS_WORLD = DEFAULT_WORLD.with_name("one-hidden.toml")
 
 
 def _version() -> str:
@@ -760,6 +762,10 @@ def demo(out_dir: Path, part: Path | None) -> None:
     _program(p, DEMO_CELL, tp.cl, out_dir / p.name)
     click.echo("")
     _run_loop(p, DEMO_CELL, DEFAULT_WORLD, 2, 4, out_dir / p.name / "loop")
+    click.echo("")
+    from compensation.diagnose_cli import demo_diagnosis
+
+    demo_diagnosis(p, DEMO_CELL, DEMO_DIAGNOSIS_WORLD, out_dir / p.name / "diagnosis")
 
 
 from web.cli import ui as _ui  # noqa: E402  (the browser UI lives in web/)
@@ -774,3 +780,7 @@ main.add_command(_track)
 from compensation.ilc_cli import ilc as _ilc  # noqa: E402
 
 main.add_command(_ilc)
+
+from compensation.diagnose_cli import diagnose as _diagnose  # noqa: E402
+
+main.add_command(_diagnose)

@@ -5,8 +5,9 @@ default world's cut simulated and measured) with a model of one effect and the
 diagnosis test double of test_web, so the server-side state can be checked after clicks.
 Screenshots go to out/screenshots/ (test artefacts); with ROBOMILL_DOCS_SCREENSHOTS=1
 the main views are also copied to docs/screenshots/ for the README (a test run does not
-change the repository otherwise). ``make test`` installs Debian's chromium (tools/setup.sh --browser); without it
-the tests are skipped only when not running as root.
+change the repository otherwise). ``make test`` installs Debian's chromium
+(tools/setup.sh --browser); without it the tests are skipped only when not running as
+root.
 """
 
 from __future__ import annotations

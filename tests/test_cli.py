@@ -63,6 +63,10 @@ def test_demo_runs_on_the_bundled_sample(tmp_path):
     assert res.exit_code == 0, res.output
     assert "xiong2020-blade" in res.output and "twist" in res.output
     assert (tmp_path / "xiong2020-blade" / "surface.ply").stat().st_size > 0
+    # It ends with the diagnosis of the nominal model in the world that hides a 0.06 mm
+    # spindle runout from it: the effect is named, added, and the residual falls.
+    assert "missing effect: SpindleRunout" in res.output
+    assert "verdict now: no systematic residual" in res.output
 
 
 def test_json_output_is_parseable(sample_part_path):

@@ -1,0 +1,174 @@
+"""``robomill diagnose``: compare a model with a measured part, say where it fails and which
+effect is missing, optionally add effects and refit (see :mod:`compensation.diagnose`)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+from cam.errors import InputFileError
+
+__all__ = ["demo_diagnosis", "diagnose", "print_diagnosis"]
+
+
+def _shown(path) -> str:
+    rel = os.path.relpath(str(path))
+    return str(path) if rel.startswith("..") else rel
+
+
+def print_diagnosis(d, refit=None) -> None:
+    """The comparison, the failing regions, the ranking and the verdict on the screen."""
+    from compensation.diagnose import _text
+
+    click.echo(_text(d, refit).rstrip("\n"))
+
+
+@click.command("diagnose")
+@click.argument("points_file", metavar="POINTS", type=click.Path(dir_okay=False, path_type=Path))
+@click.option(
+    "--part",
+    "part_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="Part file the points were measured on.",
+)
+@click.option(
+    "--cell",
+    "cell_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="Cell file the part was cut in.",
+)
+@click.option(
+    "--model",
+    "model_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="model.toml: the effects you believe in.",
+)
+@click.option(
+    "--candidates",
+    default="",
+    metavar="LIST",
+    help="Comma-separated effects to try (default: every repeatable effect not in the model).",
+)
+@click.option(
+    "--add",
+    "add",
+    multiple=True,
+    metavar="EFFECT",
+    help="Add this effect (all parameters fitted) and refit; repeatable, in order.",
+)
+@click.option(
+    "--dexels",
+    default="200x30",
+    show_default=True,
+    metavar="N_UxN_V",
+    help="Dexel grid of the model's cut simulation.",
+)
+@click.option(
+    "-o",
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("out/diagnosis"),
+    show_default=True,
+    help="Output folder.",
+)
+def diagnose(points_file, part_file, cell_file, model_file, candidates, add, dexels, out_dir):
+    """Compare a model with a measured part: residual map, where the model fails, which
+    effect is missing (ranked by BIC), confusable effects; --add refits step by step."""
+    from cam.part import load_part
+    from compensation.diagnose import add_and_refit, write_diagnosis
+    from compensation.diagnose import diagnose as run
+    from compensation.model import load_model
+    from metrology.importers import load_points
+    from robotprog.cell import load_cell
+    from robotprog.ik import IKError
+
+    try:
+        grid = tuple(int(x) for x in dexels.lower().split("x"))
+        if len(grid) != 2 or min(grid) < 2:
+            raise ValueError
+    except ValueError:
+        raise click.BadParameter(f"expected N_UxN_V, e.g. 200x30; got {dexels!r}") from None
+    part = load_part(part_file)
+    cell = load_cell(cell_file)
+    model = load_model(model_file)
+    points = load_points(points_file)
+    names = [c.__name__ for c in model.registry]
+    for a in add:
+        if a not in names:
+            raise InputFileError(
+                model_file, "--add", f"unknown effect {a!r}; known: {', '.join(names)}"
+            )
+        if a in model.effects:
+            raise InputFileError(model_file, "--add", f"the model already has {a}")
+    cand = [c.strip() for c in candidates.split(",") if c.strip()] or None
+    for c in cand or ():
+        if c not in names:
+            raise InputFileError(
+                model_file, "--candidates", f"unknown effect {c!r}; known: {', '.join(names)}"
+            )
+    with click.progressbar(length=1 + len(add), label="diagnosing") as bar:
+        try:
+            if add:
+                res = add_and_refit(part, cell, points, model, add, candidates=cand, dexels=grid)
+                last, refit = res.steps[-1], res
+            else:
+                last, refit = run(part, cell, points, model, candidates=cand, dexels=grid), None
+        except IKError as exc:
+            raise InputFileError(cell_file, "", str(exc)) from None
+        except ValueError as exc:
+            raise InputFileError(points_file, "", str(exc)) from None
+        bar.update(1 + len(add))
+    files = write_diagnosis(refit or last, out_dir)
+    print_diagnosis(refit.steps[0] if refit else last, refit)
+    if refit:
+        click.echo("after the added effect(s):")
+        print_diagnosis(last)
+    for f in files:
+        click.echo(f"  wrote           {_shown(f)}")
+
+
+def demo_diagnosis(part, cell_file, world_file, out_dir: Path, steps: int = 2) -> None:
+    """The end of ``robomill demo``: machine ``part`` in the world, diagnose the sample
+    nominal model against the measurement, add the effect each diagnosis proposes (up to
+    ``steps``) and print the error falling step by step."""
+    from compensation.diagnose import Refit, nominal_program, write_diagnosis
+    from compensation.diagnose import diagnose as run
+    from compensation.model import load_model
+    from compensation.world import load_world, simulate
+    from metrology.report import measure
+    from robotprog.cell import load_cell
+
+    models = Path(__file__).resolve().parents[1] / "samples" / "models"
+    cell = load_cell(cell_file)
+    world = load_world(world_file, part)
+    model = load_model(models / "nominal.toml")
+    program = nominal_program(part, cell)
+    sim = simulate(part, cell, world, program)
+    m = measure(part, sim.points)
+    kw = {"program": program, "measurement": m, "cache": {}}
+    hidden = [type(w.effect).__name__ for w in world.effects if w.hidden]
+    click.echo(f"diagnosis: model {model.name} against {part.name} cut in world {world.name}")
+    click.echo(f"  (hidden in the world: {', '.join(hidden) or 'nothing'})")
+    ds, added = [run(part, cell, sim.points, model, **kw)], []
+    print_diagnosis(ds[0])
+    while ds[-1].proposed and len(added) < steps:
+        added.append(ds[-1].proposed)
+        model = model.with_effect(ds[-1].proposed)
+        ds.append(run(part, cell, sim.points, model, **kw))
+    res = Refit(tuple(ds), tuple(added))
+    if added:
+        click.echo("add and refit:")
+        for row in res.table():
+            click.echo(
+                f"  {row['added'] or '(model)':<18} residual RMS {row['rms_mm'] * 1000:6.1f} um, "
+                f"Moran Z {row['moran_z']:6.2f}"
+            )
+        click.echo(f"  verdict now: {ds[-1].verdict}")
+    for f in write_diagnosis(res, out_dir):
+        click.echo(f"  wrote           {_shown(f)}")

@@ -1,0 +1,298 @@
+"""The user's model of a cell (``model.toml``, schema ``robomill-model`` v1).
+
+A model is the list of physical effects a user believes in, each parameter given a value
+or the string ``"fit"`` (to be fitted to a measurement). It has the shape of a world file
+without what only a simulation knows (no seed, tracker, sampling, hidden flags or noise):
+
+    format = "robomill-model"
+    version = 1
+    name = "nominal"
+
+    [plugins]                       # optional: user effects (subclasses of Effect)
+    paths = ["my_effects.py"]       # relative to the model file
+
+    [[effect]]
+    type = "CuttingForce"           # no coefficients: the part file's material
+    [[effect]]
+    type = "JointCompliance"        # no compliances: 1/K of the robot file's stiffness
+    [[effect]]
+    type = "ToolBending"
+    scale = "fit"                   # fitted to the measurement (starts at 1, the beam)
+
+Defaults a model takes from the part and cell: a ``CuttingForce`` without coefficients
+takes the part file's material, a ``JointCompliance`` without compliances the robot
+file's 1/K; a ``"fit"`` parameter starts from those values (else from the parameter's
+default). Non-repeatable effects (``PathRepeatability``) and material scatter are noise,
+not model: the diagnosis measures them as its floor, so a model refuses them.
+
+User effects: a Python file named in ``[plugins] paths`` (every ``Effect`` subclass it
+defines is registered under its class name), or a package declaring entry points in the
+group ``robomill.effects`` (each naming an ``Effect`` subclass). They then appear as
+candidates of a diagnosis like the library's.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import inspect
+import math
+import sys
+from dataclasses import dataclass, field, replace
+from importlib.metadata import entry_points
+from pathlib import Path
+
+from cam.errors import InputFileError, check_header, line_of_key, read_toml
+from compensation.effects import EFFECTS, Effect
+
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "FIT",
+    "MODEL_SCHEMA",
+    "NON_REPEATABLE",
+    "Model",
+    "ModelEffect",
+    "build_effects",
+    "effect_registry",
+    "load_model",
+    "load_plugin_file",
+]
+
+MODEL_SCHEMA = "robomill-model"
+ENTRY_POINT_GROUP = "robomill.effects"
+FIT = "fit"
+NON_REPEATABLE = ("PathRepeatability",)  # noise: the diagnosis's floor, never a candidate
+_NOISE_SETTINGS = ("scatter", "seed", "hidden", "corr_time")
+
+
+@dataclass(frozen=True)
+class ModelEffect:
+    """One effect of a model: its type (class name), parameter values (float or "fit"),
+    and other constructor settings (e.g. SpindleTilt's pivot)."""
+
+    type: str
+    values: tuple[tuple[str, float | str], ...] = ()
+    settings: tuple[tuple[str, object], ...] = ()
+
+    @property
+    def free(self) -> tuple[str, ...]:
+        return tuple(k for k, v in self.values if v == FIT)
+
+
+@dataclass(frozen=True)
+class Model:
+    """A user's model: name, effects (in order), the effect classes it can name (library,
+    entry points and plugin files) and the file it came from."""
+
+    name: str
+    entries: tuple[ModelEffect, ...]
+    registry: tuple[type, ...] = field(default=tuple(EFFECTS), repr=False)
+    path: Path | None = None
+
+    @property
+    def effects(self) -> tuple[str, ...]:
+        return tuple(e.type for e in self.entries)
+
+    def effect_class(self, name: str) -> type:
+        for cls in self.registry:
+            if cls.__name__ == name:
+                return cls
+        raise KeyError(
+            f"unknown effect {name!r}; known: {', '.join(c.__name__ for c in self.registry)}"
+        )
+
+    def with_effect(self, name: str, **values: float | str) -> Model:
+        """The model plus effect ``name`` with every parameter "fit" (or ``values``)."""
+        cls = self.effect_class(name)
+        if name in self.effects:
+            raise ValueError(f"the model already has {name}")
+        vals = {p.name: values.get(p.name, FIT) for p in cls.params}
+        entry = ModelEffect(name, tuple(vals.items()))
+        return replace(self, entries=(*self.entries, entry), name=f"{self.name}+{name}")
+
+    def without_effect(self, name: str) -> Model:
+        if name not in self.effects:
+            raise ValueError(f"the model has no {name}")
+        return replace(self, entries=tuple(e for e in self.entries if e.type != name))
+
+    def with_values(self, fitted: dict[tuple[str, str], float]) -> Model:
+        """The model with the "fit" parameters in ``fitted`` ({(type, param): value})
+        fixed at those values."""
+        entries = []
+        for e in self.entries:
+            vals = tuple((k, fitted.get((e.type, k), v)) for k, v in e.values)
+            entries.append(replace(e, values=vals))
+        return replace(self, entries=tuple(entries))
+
+    def to_toml(self) -> str:
+        """The model as a ``model.toml`` text (plugin paths not included)."""
+        lines = [f'format = "{MODEL_SCHEMA}"', "version = 1", f'name = "{self.name}"']
+        for e in self.entries:
+            lines += ["", "[[effect]]", f'type = "{e.type}"']
+            for k, v in e.settings + e.values:
+                lines.append(f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v!r}")
+        return "\n".join(lines) + "\n"
+
+
+def load_plugin_file(path: Path) -> tuple[type, ...]:
+    """The Effect subclasses defined in the Python file ``path`` (imported as a module of
+    its own name); ImportError/SyntaxError propagate to the caller."""
+    name = f"robomill_plugin_{path.stem}_{abs(hash(str(path.resolve())))}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot import {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return tuple(
+        obj
+        for obj in vars(module).values()
+        if inspect.isclass(obj)
+        and issubclass(obj, Effect)
+        and obj.__module__ == name
+        and not inspect.isabstract(obj)
+    )
+
+
+def effect_registry(plugins: tuple[type, ...] = ()) -> tuple[type, ...]:
+    """The library's effects, those of installed entry points (group ``robomill.effects``)
+    and ``plugins``; a later class of the same name replaces an earlier one."""
+    found = list(EFFECTS)
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        obj = ep.load()
+        found += [c for c in (obj if isinstance(obj, (list, tuple)) else [obj])]
+    found += list(plugins)
+    by_name: dict[str, type] = {}
+    for cls in found:
+        if not (inspect.isclass(cls) and issubclass(cls, Effect)):
+            raise TypeError(f"{cls!r} is not an Effect subclass")
+        by_name[cls.__name__] = cls
+    return tuple(by_name.values())
+
+
+def _entry(path: Path, text: str, i: int, table: dict, registry: tuple[type, ...]) -> ModelEffect:
+    kind = table.get("type")
+    names = {c.__name__: c for c in registry}
+    where = line_of_key(text, "effect", "type", i)
+    if kind not in names:
+        raise InputFileError(
+            path, f"effect[{i}].type", f"must be one of {', '.join(sorted(names))}", where
+        )
+    if kind in NON_REPEATABLE:
+        raise InputFileError(
+            path,
+            f"effect[{i}].type",
+            f"{kind} is non-repeatable noise, not a model effect (the diagnosis measures it "
+            "as its floor)",
+            where,
+        )
+    cls = names[kind]
+    params = {p.name: p for p in cls.params}
+    values, settings = [], []
+    for key, val in table.items():
+        line = line_of_key(text, "effect", key, i)
+        if key == "type":
+            continue
+        if key in _NOISE_SETTINGS:
+            raise InputFileError(
+                path, f"effect[{i}].{key}", "noise and truth belong in a world, not a model", line
+            )
+        if key in params:
+            p = params[key]
+            if val == FIT:
+                values.append((key, FIT))
+                continue
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+                raise InputFileError(
+                    path, f"effect[{i}].{key}", f'needs a number ({p.unit}) or "fit"', line
+                )
+            if not p.bounds[0] <= val <= p.bounds[1]:
+                raise InputFileError(
+                    path,
+                    f"effect[{i}].{key}",
+                    f"{val} {p.unit} is outside [{p.bounds[0]}, {p.bounds[1]}]",
+                    line,
+                )
+            values.append((key, float(val)))
+            continue
+        sig = inspect.signature(cls.__init__).parameters
+        if key not in sig or key in ("self", "values"):
+            raise InputFileError(
+                path,
+                f"effect[{i}].{key}",
+                f"{kind} has no parameter or setting {key!r} (parameters: {', '.join(params)})",
+                line,
+            )
+        settings.append((key, val))
+    return ModelEffect(kind, tuple(values), tuple(settings))
+
+
+def load_model(path: str | Path) -> Model:
+    """Read a ``model.toml``. InputFileError names the file, line and field of any
+    problem (unknown effect or parameter, a value outside its bounds, noise settings, a
+    plugin file that does not import)."""
+    path = Path(path)
+    text, data = read_toml(path)
+    check_header(
+        path,
+        text,
+        data,
+        MODEL_SCHEMA,
+        {"format", "version", "name", "description", "effect", "plugins"},
+    )
+    plugins: list[type] = []
+    paths = data.get("plugins", {}).get("paths", [])
+    if not isinstance(paths, list) or not all(isinstance(p, str) for p in paths):
+        raise InputFileError(
+            path,
+            "plugins.paths",
+            "needs a list of file names",
+            line_of_key(text, "plugins", "paths"),
+        )
+    for p in paths:
+        file = (path.parent / p).resolve()
+        try:
+            plugins += load_plugin_file(file)
+        except (OSError, ImportError, SyntaxError) as exc:
+            raise InputFileError(
+                path,
+                "plugins.paths",
+                f"{p}: cannot import ({exc})",
+                line_of_key(text, "plugins", "paths"),
+            ) from None
+    registry = effect_registry(tuple(plugins))
+    tables = data.get("effect", [])
+    entries = tuple(_entry(path, text, i, t, registry) for i, t in enumerate(tables))
+    seen = [e.type for e in entries]
+    for i, name in enumerate(seen):
+        if name in seen[:i]:
+            raise InputFileError(
+                path,
+                f"effect[{i}].type",
+                f"{name} appears twice",
+                line_of_key(text, "effect", "type", i),
+            )
+    return Model(str(data.get("name", path.stem)), entries, registry, path)
+
+
+def build_effects(model: Model, part, cell) -> list[Effect]:
+    """Effect objects of ``model`` for ``part`` in ``cell``: given values set, "fit"
+    parameters at their starting values (see the module docstring)."""
+    out = []
+    for e in model.entries:
+        cls = model.effect_class(e.type)
+        given = {k: v for k, v in e.values if v != FIT}
+        start: dict[str, float] = {}
+        if e.type == "CuttingForce":
+            m = part.material
+            start = {"k_tc": m.k_tc, "k_rc": m.k_rc, "k_te": m.k_te, "k_re": m.k_re}
+        elif e.type == "JointCompliance":
+            k = cell.robot.stiffness
+            start = {f"c{i + 1}": 1.0 / float(ki) for i, ki in enumerate(k)}
+        elif e.type == "ToolBending":
+            start = {"scale": 1.0}
+        vals = {p.name: start.get(p.name, p.default) for p in cls.params}
+        vals.update(given)
+        for p in cls.params:  # starting values inside the bounds
+            vals[p.name] = min(max(vals[p.name], p.bounds[0]), p.bounds[1])
+        out.append(cls(**dict(e.settings), **vals))
+    return out
