@@ -3,9 +3,8 @@
 The UI runs in this process on the bundled sample (xiong2020-blade, kr210-flank, the
 default world's cut simulated and measured) with a model of one effect and the
 diagnosis test double of test_web, so the server-side state can be checked after clicks.
-Screenshots go to out/screenshots/ (test artefacts); with ROBOMILL_DOCS_SCREENSHOTS=1
-the main views are also copied to docs/screenshots/ for the README (a test run does not
-change the repository otherwise). ``make test`` installs Debian's chromium
+Screenshots go to out/screenshots/ (test artefacts; the README's come from the real
+diagnosis, not this double). ``make test`` installs Debian's chromium
 (tools/setup.sh --browser); without it the tests are skipped only when not running as
 root.
 """
@@ -26,7 +25,6 @@ from tests.test_web import FakeBackend, synthetic_points
 
 ROOT = Path(__file__).resolve().parents[1]
 SHOTS = ROOT / "out" / "screenshots"
-DOCS = ROOT / "docs" / "screenshots"
 FLAGS = [
     "--headless",
     "--no-sandbox",  # required as root
@@ -142,13 +140,10 @@ def page(browser, ui, requests):
     pg.close()
 
 
-def _shot(pg, name: str, docs: bool = False) -> np.ndarray:
+def _shot(pg, name: str) -> np.ndarray:
     SHOTS.mkdir(parents=True, exist_ok=True)
     data = pg.screenshot()
     (SHOTS / f"{name}.png").write_bytes(data)
-    if docs and os.environ.get("ROBOMILL_DOCS_SCREENSHOTS") == "1":
-        DOCS.mkdir(parents=True, exist_ok=True)
-        (DOCS / f"{name}.png").write_bytes(data)
     return _png(data)
 
 
@@ -174,7 +169,7 @@ def test_page_is_offline_and_draws_the_measured_part(page, ui, requests):
     r, b = view[..., 0], view[..., 2]
     assert ((b - r) > 60).sum() > 200, "no gouge-blue pixels in the 3-D view"
     assert ((r - b) > 60).sum() < ((b - r) > 60).sum()
-    _shot(page, "part", docs=True)
+    _shot(page, "part")
     # The colour bar: an image in the panel, blue at its left end and red at its right.
     bar = page.locator("img").filter(visible=True)
     boxes = [bar.nth(i).bounding_box() for i in range(bar.count())]
@@ -207,7 +202,7 @@ def test_add_the_top_candidate_refits_and_every_tab_sees_it(page, browser, ui):
     _wait(lambda: ui.view.map == "residual", 10, "the residual map")
     page.get_by_role("tab", name="Diagnose").click()
     time.sleep(1.5)
-    _shot(page, "diagnosis", docs=True)
+    _shot(page, "diagnosis")
     # A second tab shows the same, server-side state.
     other = browser.new_page(viewport={"width": 1400, "height": 900})
     try:
@@ -221,11 +216,11 @@ def test_add_the_top_candidate_refits_and_every_tab_sees_it(page, browser, ui):
     page.get_by_role("tab", name="Plots").click()
     page.get_by_text("Residual RMS against the effects added").first.wait_for(timeout=10_000)
     time.sleep(1.0)
-    _shot(page, "plots", docs=True)
+    _shot(page, "plots")
     page.get_by_role("tab", name="View").click()
     page.get_by_role("radio", name="Cell").or_(page.get_by_role("button", name="Cell")).click()
     time.sleep(1.5)
-    _shot(page, "cell", docs=True)
+    _shot(page, "cell")
 
 
 def test_a_bad_point_file_shows_a_message(page, ui, data):
