@@ -23,6 +23,7 @@ from cam.plan import ToolPath, plan_tool_path, write_tool_path
 from cam.ruled import RuledSurface, ruled_surface_facts
 from cam.surface import surface_area, tessellate
 from cam.toolpath import ToolPathError, ToolPathWarning
+from compensation.cli_options import cell_option, out_option
 
 __all__ = ["main", "part_report", "toolpath_report"]
 
@@ -177,27 +178,6 @@ class _Group(click.Group):
             raise _UserError(str(exc)) from None
 
 
-def _out_option(default: Path | None, help: str):
-    return click.option(
-        "-o",
-        "--out",
-        "out_dir",
-        type=click.Path(file_okay=False, path_type=Path),
-        default=default,
-        show_default=default is not None,
-        help=help,
-    )
-
-
-_cell_option = click.option(
-    "--cell",
-    "cell_file",
-    type=click.Path(dir_okay=False, path_type=Path),
-    required=True,
-    help="Cell file (robot, placements, tool).",
-)
-
-
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(_version(), "--version", prog_name="robomill")
 def main() -> None:
@@ -206,7 +186,7 @@ def main() -> None:
 
 @main.command("part-info")
 @click.argument("part", type=click.Path(dir_okay=False, path_type=Path))
-@_out_option(None, "Write surface.ply, surface.stl and facts.json to OUT/<part name>/.")
+@out_option(None, "Write surface.ply, surface.stl and facts.json to OUT/<part name>/.")
 @click.option(
     "--chord-tol",
     type=click.FloatRange(min=1e-5, min_open=False),
@@ -285,7 +265,7 @@ def _plan_quietly(part: Part, **kw) -> ToolPath:
 
 @main.command()
 @click.argument("part", type=click.Path(dir_okay=False, path_type=Path))
-@_out_option(Path("out"), "Files go to OUT/<part name>/.")
+@out_option(Path("out"), "Files go to OUT/<part name>/.")
 @click.option(
     "--grid",
     callback=_grid,
@@ -353,7 +333,7 @@ def _formats(ctx, param, value: str) -> tuple[str, ...]:
 
 @main.command()
 @click.argument("part", type=click.Path(dir_okay=False, path_type=Path))
-@_cell_option
+@cell_option
 @click.option(
     "--toolpath",
     "cl_file",
@@ -361,7 +341,7 @@ def _formats(ctx, param, value: str) -> tuple[str, ...]:
     default=None,
     help="CL file to use (default: plan the nominal path now).",
 )
-@_out_option(Path("out"), "Files go to OUT/<part name>/.")
+@out_option(Path("out"), "Files go to OUT/<part name>/.")
 @click.option(
     "--format",
     "formats",
@@ -452,7 +432,7 @@ def _program(
 
 @main.command()
 @click.argument("part", type=click.Path(dir_okay=False, path_type=Path))
-@_cell_option
+@cell_option
 @click.option(
     "--world",
     "world_file",
@@ -461,7 +441,7 @@ def _program(
     show_default="samples/worlds/default.toml",
     help="World file (effects, seed, tracker, probing plan).",
 )
-@_out_option(Path("out"), "Files go to OUT/<part name>/.")
+@out_option(Path("out"), "Files go to OUT/<part name>/.")
 def simulate(part, cell_file, world_file, out_dir):
     """Machine a part in a simulated world and measure it with the simulated tracker."""
     from compensation.world import load_world, write_simulation
@@ -500,7 +480,7 @@ def simulate(part, cell_file, world_file, out_dir):
 
 @main.command()
 @click.argument("part", type=click.Path(dir_okay=False, path_type=Path))
-@_cell_option
+@cell_option
 @click.option(
     "--world",
     "world_file",
@@ -524,7 +504,7 @@ def simulate(part, cell_file, world_file, out_dir):
     help="Cut the nominal program's ILC-corrected version first (learned on the dynamic "
     "model, 3 iterations).",
 )
-@_out_option(Path("out"), "Files go to OUT/<part name>/loop/.")
+@out_option(Path("out"), "Files go to OUT/<part name>/loop/.")
 def loop(part, cell_file, world_file, iterations, floor_runs, ilc, out_dir):
     """Closed loop in simulation: cut, probe, align, decompose, compensate, cut again."""
     p = load_part(part)
@@ -596,12 +576,12 @@ def _run_loop(p: Part, cell_file, world_file, iterations, floor_runs, out: Path,
     required=True,
     help="Part file the points were measured on.",
 )
-@_cell_option
+@cell_option
 @click.option(
     "--jobs", type=click.IntRange(1, 64), default=1, show_default=True, help="Worker processes."
 )
 @click.option("--force", is_flag=True, help="Redo inputs whose outputs are up to date.")
-@_out_option(Path("out/compensated"), "One folder per input, and summary.csv.")
+@out_option(Path("out/compensated"), "One folder per input, and summary.csv.")
 def compensate(inputs, part_file, cell_file, jobs, force, out_dir):
     """Batch compensation: measured point files (files, folders, globs) to compensated
     robot programs."""
@@ -678,7 +658,7 @@ def compensate(inputs, part_file, cell_file, jobs, force, out_dir):
     show_default=True,
     help="Tolerance band drawn on the plots, mm.",
 )
-@_out_option(Path("out"), "Files go to OUT/<points file name>/.")
+@out_option(Path("out"), "Files go to OUT/<points file name>/.")
 def measure_report(
     points_file, part_file, frame, columns, units, probe_radius, lock, reject, tolerance, out_dir
 ):
@@ -737,7 +717,7 @@ def measure_report(
 
 
 @main.command()
-@_out_option(Path("out"), "Output folder.")
+@out_option(Path("out"), "Output folder.")
 @click.option(
     "--part",
     type=click.Path(dir_okay=False, path_type=Path),

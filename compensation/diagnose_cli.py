@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from cam.errors import InputFileError
+from compensation.cli_options import cell_option, out_option
 
 __all__ = ["demo_diagnosis", "diagnose", "print_diagnosis"]
 
@@ -34,13 +35,7 @@ def print_diagnosis(d, refit=None) -> None:
     required=True,
     help="Part file the points were measured on.",
 )
-@click.option(
-    "--cell",
-    "cell_file",
-    type=click.Path(dir_okay=False, path_type=Path),
-    required=True,
-    help="Cell file the part was cut in.",
-)
+@cell_option
 @click.option(
     "--model",
     "model_file",
@@ -68,15 +63,7 @@ def print_diagnosis(d, refit=None) -> None:
     metavar="N_UxN_V",
     help="Dexel grid of the model's cut simulation.",
 )
-@click.option(
-    "-o",
-    "--out",
-    "out_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("out/diagnosis"),
-    show_default=True,
-    help="Output folder.",
-)
+@out_option(Path("out/diagnosis"), "Output folder.")
 def diagnose(points_file, part_file, cell_file, model_file, candidates, add, dexels, out_dir):
     """Compare a model with a measured part: residual map, where the model fails, which
     effect is missing (ranked by BIC), confusable effects; --add refits step by step."""

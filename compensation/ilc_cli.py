@@ -8,6 +8,7 @@ import click
 import numpy as np
 
 from cam.errors import InputFileError
+from compensation.cli_options import cell_option, out_option
 
 __all__ = ["ilc", "program_head"]
 
@@ -25,13 +26,7 @@ def program_head(program, duration: float | None):
 
 @click.command()
 @click.argument("part", type=click.Path(dir_okay=False, path_type=Path))
-@click.option(
-    "--cell",
-    "cell_file",
-    type=click.Path(dir_okay=False, path_type=Path),
-    required=True,
-    help="Cell file (robot, placements, tool).",
-)
+@cell_option
 @click.option(
     "--world",
     "world_file",
@@ -54,15 +49,7 @@ def program_head(program, duration: float | None):
 @click.option(
     "--duration", type=float, default=None, help="Learn on the program's first seconds only."
 )
-@click.option(
-    "-o",
-    "--out",
-    "out_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("out"),
-    show_default=True,
-    help="Files go to OUT/<part name>/ilc-<method>/.",
-)
+@out_option(Path("out"), "Files go to OUT/<part name>/ilc-<method>/.")
 def ilc(part, cell_file, world_file, method, iterations, q_cutoff, h, duration, out_dir):
     """Offline ILC of the part's program on the dynamic robot model in a simulated world:
     error per iteration, plots, and the corrected program files."""

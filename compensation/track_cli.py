@@ -23,6 +23,7 @@ import numpy as np
 
 from cam import atomic
 from cam.errors import InputFileError
+from compensation.cli_options import out_option
 
 __all__ = ["track", "track_scenario"]
 
@@ -159,15 +160,7 @@ def _csv(t, errors) -> str:
     show_default=True,
     help="Seconds left out at the start of the statistics (the loop's settling).",
 )
-@click.option(
-    "-o",
-    "--out",
-    "out_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("out"),
-    show_default=True,
-    help="Files go to OUT/<part name>/track/.",
-)
+@out_option(Path("out"), "Files go to OUT/<part name>/track/.")
 def track(part, cell_file, world_file, mode, gain, settle, out_dir):
     """Run a part's program on the dynamic model with the laser tracker's online
     correction and without it; error tables, plots and the corrected program."""

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from compensation.cli_options import out_option
+
 __all__ = ["ui"]
 
 _file = click.Path(dir_okay=False, path_type=Path)
@@ -46,15 +48,7 @@ _file = click.Path(dir_okay=False, path_type=Path)
     type=click.Path(file_okay=False, path_type=Path),
     help="Folder whose files the page offers (repeatable; default: samples/).",
 )
-@click.option(
-    "-o",
-    "--out",
-    "out_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("out"),
-    show_default=True,
-    help="Output folder: simulated points and exports (also offered in the page).",
-)
+@out_option(Path("out"), "Output folder: simulated points and exports (also offered in the page).")
 def ui(part, cell, points, model, world, host, port, data_dirs, out_dir) -> None:
     """Open the browser UI: the part, its measured errors, the model's diagnosis and the
     compensation loop, in a page served on HOST:PORT."""
