@@ -235,3 +235,42 @@ def test_a_bad_point_file_shows_a_message(page, ui, data):
     _shot(page, "bad-file")
     # The server lives on: the sample is still there to go back to.
     assert ws.part is not None and ws.program is not None
+
+
+def test_a_new_user_finds_adds_and_sees_the_hidden_effect(browser, tmp_path):
+    """The real diagnosis, from the page alone: the sample blade cut in the world that
+    hides a 0.06 mm spindle runout from samples/models/nominal.toml. The page names the
+    runout first; "Add SpindleRunout" refits, the RMS plot gains a lower point, and the
+    verdict turns to no systematic residual."""
+    from web.app import SAMPLES, start_ui
+
+    app = start_ui(
+        port=0,
+        model=SAMPLES / "models" / "nominal.toml",
+        world=SAMPLES / "worlds" / "one-hidden.toml",
+        out_dir=tmp_path,
+    )
+    pg = browser.new_page(viewport={"width": 1400, "height": 900})
+    try:
+        pg.goto(app.url)
+        pg.get_by_text("Connected").first.wait_for(timeout=30_000)
+        ws = app.workspace
+        _wait(lambda: (ws.diagnosis is not None and not ws.busy) or ws.error, 180, "diagnosis")
+        assert ws.error is None, ws.error
+        d = ws.diagnosis
+        assert d.candidates[0]["name"] == "SpindleRunout", [c["name"] for c in d.candidates]
+        pg.get_by_role("tab", name="Diagnose").click()
+        pg.get_by_text("missing effect: SpindleRunout").first.wait_for(timeout=10_000)
+        points = len(app.panels.rms_plot.figure.data[0].y)
+        pg.get_by_role("button", name="Add SpindleRunout").click()
+        _wait(lambda: "SpindleRunout" in ws.model.effects and not ws.busy, 120, "the refit")
+        _wait(lambda: len(app.panels.rms_plot.figure.data[0].y) == points + 1, 10, "the plot")
+        rms = app.panels.rms_plot.figure.data[0].y
+        assert rms[-1] < 0.5 * rms[-2]  # 55 -> 17 um measured here
+        assert ws.diagnosis.verdict.startswith("no systematic residual"), ws.diagnosis.verdict
+        assert not ws.diagnosis.regions  # the residual map has nothing left to outline
+        pg.get_by_text("no systematic residual").first.wait_for(timeout=10_000)
+        _shot(pg, "hidden-effect-added")
+    finally:
+        pg.close()
+        app.stop()
