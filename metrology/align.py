@@ -34,6 +34,8 @@ from enum import StrEnum
 
 import numpy as np
 import scipy.linalg
+from scipy.stats import norm
+from scipy.stats import t as student_t
 
 from cam import se3
 from cam.distance import FootPoints, rigid_motion_jacobian, signed_distance
@@ -126,6 +128,34 @@ def fit_plane(points: np.ndarray, *, towards: np.ndarray | None = None) -> Plane
     return PlaneFit(_ro(c), _ro(n), _ro(r), float(np.sqrt(np.mean(r**2))), float(np.ptp(r)), len(P))
 
 
+def _least_median_residuals(P: np.ndarray) -> np.ndarray:
+    """Residuals (k,) mm of the points P : (k, 3) to whichever of their plane and its k
+    leave-one-out planes has the smallest median absolute residual. One gross outlier tilts
+    the least-squares plane so that every residual grows and the robust sigma with them
+    (masking: a 1.3 mm outlier on a 12-point face stood at 3.8 sigmas); the plane fitted
+    without it does not."""
+    k = len(P)
+    planes = [fit_plane(P)] + [fit_plane(np.delete(P, i, axis=0)) for i in range(k)]
+    res = np.array([(P - pl.point) @ pl.normal for pl in planes])  # (k + 1, k)
+    return res[np.argmin(np.median(np.abs(res), axis=1))]
+
+
+def _deleted_t(P: np.ndarray, i: int) -> float:
+    """Studentised deleted residual of point i of P : (k, 3) against the plane of the
+    others: its distance over the others' residual sigma (k - 4 degrees of freedom) times
+    sqrt(1 + x' (X'X)^-1 x), the spread of a new point's residual at its place in the
+    plane (X: 1 and the two in-plane coordinates of the others)."""
+    Q = np.delete(P, i, axis=0)
+    c = Q.mean(axis=0)
+    _, _, Vt = np.linalg.svd(Q - c, full_matrices=False)
+    X = np.column_stack([np.ones(len(Q)), (Q - c) @ Vt[:2].T])
+    x = np.r_[1.0, (P[i] - c) @ Vt[:2].T]
+    r = (Q - c) @ Vt[2]
+    sigma = np.sqrt(r @ r / max(len(Q) - 3, 1))
+    lev = x @ np.linalg.solve(X.T @ X, x)
+    return float(((P[i] - c) @ Vt[2]) / max(sigma * np.sqrt(1.0 + lev), 1e-12))
+
+
 def _gram_schmidt(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """(3, 3) with orthonormal columns from a, b, c in this order of priority (columns may
     form a left-handed frame if a, b, c do)."""
@@ -198,9 +228,13 @@ def coarse_align_datums(
 ) -> CoarseAlignment:
     """T_part_tracker from the points on the three datum faces (features ``datum_<name>``).
 
-    Gross outliers among a face's points (residual beyond ``reject`` robust sigmas, from
-    the median absolute residual) are dropped and the plane refitted, while at least four
-    points remain; their labels are listed in ``rejected`` (None keeps every point).
+    Gross outliers among a face's points are dropped and the plane refitted, while at
+    least four points remain. With 8 points or more, one at a time: the point farthest
+    from the least-median plane (see :func:`_least_median_residuals`) goes when its
+    studentised distance to the plane of the others (:func:`_deleted_t`) is beyond the
+    t quantile of a normal tail of ``reject`` sigmas; with fewer, points beyond ``reject``
+    robust sigmas (median absolute residual) of the plane. Their labels are listed in
+    ``rejected`` (None keeps every point).
 
     Each face: a least-squares plane through its ball centres (tracker frame, mm), oriented
     outward (away from all the other measured points, which lie on the workblank behind
@@ -232,7 +266,18 @@ def coarse_align_datums(
         inside = points.xyz[~mask].mean(axis=0)
         keep = np.flatnonzero(mask)
         plane = fit_plane(points.xyz[keep])
-        while reject is not None and keep.size > 4:
+        while reject is not None and keep.size >= 8:
+            # The worst point by the least-median plane, then tested by its studentised
+            # deleted residual at the t quantile of the normal tail beyond ``reject``.
+            worst = int(np.argmax(np.abs(_least_median_residuals(points.xyz[keep]))))
+            t_max = student_t.isf(norm.sf(reject), keep.size - 4)
+            if abs(_deleted_t(points.xyz[keep], worst)) <= t_max:
+                break
+            dropped.append(points.labels[keep[worst]])
+            keep = np.delete(keep, worst)
+            plane = fit_plane(points.xyz[keep])
+        while reject is not None and 4 < keep.size < 8:
+            # Too few points for the others' spread to mean much: the median rule.
             res_k = plane.residuals
             sigma = 1.4826 * np.median(np.abs(res_k - np.median(res_k)))
             bad = np.abs(res_k) > reject * max(sigma, 1e-9)

@@ -218,6 +218,64 @@ def test_coarse_datum_alignment_with_noise_is_a_good_start(sample_part, rng):
     assert all(f.centres.flatness > 0 for f in c.planes)
 
 
+def test_one_gross_outlier_on_a_datum_face_is_rejected_not_masked():
+    """Known truth: 12 noisy points per datum face (the default world's plan), one of them
+    moved 0.5 to 1.5 mm along the face normal. A least-squares plane tilts towards it and
+    masks it (it stood at 3.8 robust sigmas on the default world's seed 6); the least-median
+    plane and the studentised deleted residual find exactly it, and over 300 clean faces
+    reject almost nothing (a normal tail of 4 sigmas at the t quantile of 8 degrees of
+    freedom, for the worst of 12 points: about 1 face in 1000 by chance)."""
+    from scipy.stats import norm
+    from scipy.stats import t as student_t
+
+    from metrology.align import _deleted_t, _least_median_residuals
+
+    t_max = student_t.isf(norm.sf(4.0), 12 - 4)  # what coarse_align_datums uses at 4 sigma
+    rng = np.random.default_rng(17)
+    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    ring = np.column_stack([6 * np.cos(ang), 3 * np.sin(ang), np.zeros(12)])  # mm, small face
+    found = false = 0
+    for k in range(300):
+        P = ring + rng.normal(0, 0.012, ring.shape)
+        bad = k % 2 == 0
+        if bad:
+            P[k % 12, 2] += rng.choice([-1, 1]) * rng.uniform(0.5, 1.5)
+        w = int(np.argmax(np.abs(_least_median_residuals(P))))
+        hit = abs(_deleted_t(P, w)) > t_max
+        found += bad and hit and w == k % 12
+        false += (not bad) and hit
+    assert found == 150
+    assert false <= 2
+    # Through coarse_align_datums on the default world's part that showed it (seed 6:
+    # C002 probed 1.3 mm off; the face's least-squares RMS had been 0.35 mm).
+    import warnings
+    from pathlib import Path
+
+    from cam.part import load_part
+    from compensation.world import load_world, simulate
+    from robotprog.cell import load_cell
+
+    root = Path(__file__).resolve().parents[1] / "samples"
+    part = load_part(root / "xiong2020-blade" / "part.toml")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = simulate(
+            part,
+            load_cell(root / "cells" / "kr210-flank.toml"),
+            load_world(root / "worlds" / "default.toml", part),
+            seed=6,
+        )
+    datum_outliers = {
+        lab
+        for lab, f, o in zip(sim.points.labels, sim.points.features, sim.outlier, strict=True)
+        if o and f.startswith("datum")
+    }
+    assert datum_outliers == {"C002"}
+    c = coarse_align_datums(sim.points, part.datums)
+    assert set(c.rejected) == datum_outliers
+    assert c.rms < 0.02
+
+
 def test_coarse_datum_alignment_refuses_swapped_features_and_few_points(rng):
     part = load_part(SAMPLE_PARTS[0])
     pts = _measure(part, _random_pose(rng), rng, noise=False)

@@ -203,6 +203,9 @@ def test_divergence_stops_and_keeps_the_best_program(norm_optimal_above):
             def update(self, u, e, q=None):
                 return no.update(u, 4.0 * e, q)
 
+            def __getattr__(self, name):  # the rest (sizes, solves) as the real law's
+                return getattr(no, name)
+
         return Wrapped()
 
     ir.ilclaw.norm_optimal = overshooting
