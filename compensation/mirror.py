@@ -127,16 +127,18 @@ def compensate_path(
         np.linspace(du0, du1, grid[0]), np.linspace(dv0, dv1, grid[1]), indexing="ij"
     )
     U, V = U.ravel(), V.ravel()
-    # Beyond the region the field is held at its edge value: targets over the whole surface
-    # keep the axis curves from drifting where nothing was measured.
-    Uf, Vf = np.clip(U, u0, u1), np.clip(V, v0, v1)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ToolPathWarning)
         if previous is None:
             previous = plan_tool_path(part, grid=grid, check_grid=check_grid)
         c = envelope_offset(previous, U, V)
-        e = np.asarray(field(Uf, Vf), float) - c
-        targets = part.surface.evaluate(U, V) - e[:, None] * part.surface.normals(U, V)
+
+        # Beyond the region the field is held at its edge value: targets over the whole
+        # surface keep the axis curves from drifting where nothing was measured.
+        def moved(u, v):
+            return np.asarray(field(np.clip(u, u0, u1), np.clip(v, v0, v1)), float) - c
+
+        targets = mirror_points(part.surface, moved, U, V)
         path = plan_tool_path(
             part,
             grid=grid,
