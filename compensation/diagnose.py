@@ -22,14 +22,18 @@ Steps (units mm, s, rad, N; part frame; errors + = material left):
    tests (small parameter changes).
 3. **Noise.** The non-repeatable floor is estimated from the measurement itself: the
    random sigma of its B-spline decomposition (tracker noise and fast path noise) and the
-   datum frame's error in quadrature. The datum frame's error is a random rigid motion of
-   the measured part (tens of um at the surface with 12 points per datum face: not the small
-   constant one might expect, the planes' tilts act over the lever arm to the surface). Its
+   datum frame's error in quadrature. When the model states the robot's path repeatability
+   (``PathRepeatability``), the wander's covariance along the path (:func:`path_factor`)
+   is added and the white sigma is the decomposition's less the wander's share. The datum
+   frame's error is a random rigid motion of the measured part (8 to 10 um RMS at the
+   surface with 48 points per datum face, 18 um with 12: not the small constant one might
+   expect, the planes' tilts act over the lever arm to the surface). Its
    covariance (6 x 6) is propagated from the datum points' noise through the coarse
    alignment itself (:func:`datum_frame_covariance`), mapped to the points by the frame
    rows [n, x x n], and carried by generalised least squares with the noise covariance
-   sigma^2 I + B B^T in every fit, interval and BIC. It is not fitted: a fitted rigid motion
-   would hide every effect that looks like one (runout, wear, tilt on a nearly flat flank).
+   sigma^2 I + B B^T (+ P P^T) in every fit, interval and BIC. It is not fitted: a
+   fitted rigid motion would hide every effect that looks like one (runout, wear, tilt on
+   a nearly flat flank).
 4. **Systematic?** The residual is systematic when its residual-corrected Moran Z (the
    constant, the frame rows and the fitted regressors projected out) reaches ``Z_CRIT``
    (one-sided), or when its part along the datum frame's directions exceeds what the
@@ -44,12 +48,14 @@ Steps (units mm, s, rad, N; part frame; errors + = material left):
    bounds), then for effects that are not linear a bounded Gauss-Newton refinement
    (``least_squares``) from several starts on the map's exact nonlinear signature. Ranked by
    BIC = n ln(RSS/n) + k ln n (whitened RSS), reported with the RMS and Moran Z after the
-   fit, 95 % intervals (t quantile, covariance s^2 (J^T J)^-1) and the share of the
-   residual's sum of squares explained.
+   fit, 95 % intervals simultaneous over each effect's parameters (Bonferroni t quantile,
+   covariance s^2 (J^T J)^-1) and the share of the residual's sum of squares explained.
 7. **Identifiability.** For each pair of fitted candidates, how well each one's subspace
    of signatures reproduces the other's fitted signature (whitened, the model's free
    parameters projected out); when both reach ``CONFUSABLE`` the pair is confusable on this
-   measurement plan and a suggestion says what would separate them.
+   measurement plan and a suggestion says what would separate them. A pair is confusable
+   by the evidence too when the best candidate and another both leave no pattern and their
+   BIC are less than ``EVIDENCE_BIC`` apart.
 8. **Full-simulation check.** The best candidates (within ``CHECK_BIC`` of the best, at
    most ``CHECK_TOP``) are refitted through the full simulation (the model with the
    candidate added, Gauss-Newton on full re-simulations) and ranked by that fit.
@@ -66,6 +72,7 @@ import numpy as np
 from scipy.optimize import least_squares, lsq_linear
 from scipy.spatial import cKDTree
 from scipy.stats import chi2, norm
+from scipy.stats import f as f_dist
 from scipy.stats import t as student_t
 
 from cam import atomic
@@ -80,6 +87,7 @@ __all__ = [
     "CHECK_BIC",
     "CHECK_TOP",
     "CONFUSABLE",
+    "EVIDENCE_BIC",
     "Z_CRIT",
     "ContactMap",
     "Diagnosis",
@@ -102,6 +110,7 @@ CONFUSABLE = 0.95  # first canonical correlation above which two candidates are 
 _SHARE_PARTIAL = 0.5  # a candidate "partly explains" a residual it reduces this much
 CHECK_TOP = 3  # candidates refitted by full simulation at most
 CHECK_BIC = 10.0  # ... when their linearised BIC is this close to the best one's
+EVIDENCE_BIC = 2.0  # two candidates this close in BIC are not told apart by the data
 
 
 # --- prediction ---------------------------------------------------------------------------
@@ -295,21 +304,70 @@ def contact_map(part, prediction: Prediction, x: np.ndarray, n: np.ndarray, effe
 
 
 # --- statistics ---------------------------------------------------------------------------
+def _low_rank(C: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """U (n, r) orthonormal and s (r,) with U diag(s^2) U^T = C C^T (negligible parts
+    dropped)."""
+    if C.size == 0:
+        return np.zeros((C.shape[0], 0)), np.zeros(0)
+    U, s, _ = np.linalg.svd(C, full_matrices=False)
+    keep = s > 1e-6 * max(sigma, 1e-300)
+    return U[:, keep], s[keep]
+
+
+def path_factor(t: np.ndarray, n: np.ndarray, sigma: float, tau: float) -> np.ndarray:
+    """(k, r) low-rank factor P of the covariance of the robot's path wander at points cut
+    at times t (k,) s with outward normals n (k, 3): P P^T ~ sigma^2 exp(-|t_i - t_j| / tau)
+    (n_i . n_j), the normal part of a per-axis first-order (exponential) process of sigma
+    mm and correlation time tau s (:func:`compensation.effects.library.smooth_noise`).
+    The kernel is eigendecomposed on a time grid of tau / 8 (interpolated linearly to t),
+    keeping the components that carry 99.8 % of its trace (off by 1.8 % of its norm in the test)."""
+    t = np.asarray(t, float)
+    if sigma <= 0 or t.size == 0:
+        return np.zeros((t.size, 0))
+    t0, span = float(t.min()), float(np.ptp(t))
+    m = int(min(max(math.ceil(span / (tau / 8)) + 1, 2), 800))
+    h = span / (m - 1) if span > 0 else 1.0
+    grid = t0 + h * np.arange(m)
+    lam, V = np.linalg.eigh(np.exp(-np.abs(grid[:, None] - grid[None, :]) / tau))
+    lam, V = lam[::-1], V[:, ::-1]
+    keep = max(int(np.searchsorted(np.cumsum(lam) / lam.sum(), 0.998)) + 1, 1)
+    V = V[:, :keep] * np.sqrt(np.clip(lam[:keep], 0, None))
+    pos = np.clip((t - t0) / h, 0, m - 1)
+    i0 = np.minimum(pos.astype(int), m - 2) if m > 1 else np.zeros(t.size, int)
+    w = (pos - i0)[:, None]
+    phi = (1 - w) * V[i0] + w * V[np.minimum(i0 + 1, m - 1)]
+    return sigma * np.hstack([n[:, a : a + 1] * phi for a in range(3)])
+
+
 @dataclass(frozen=True, eq=False)
 class _Noise:
-    """Noise of the measured errors: covariance sigma^2 I + B B^T, B = U diag(s) (n, r),
-    the datum frame's random rigid motion seen at the points (r <= 6)."""
+    """Noise of the measured errors: covariance Sigma = sigma^2 I + B B^T + P P^T.
+    sigma : white point noise (tracker); B = U diag(s) Vt (n, <= 6) : the datum frame's
+    random rigid motion seen at the points (B = rows L, Cov_T = L L^T); P : the robot's
+    path wander (:func:`path_factor`, none when the model states none). Uc, sc : Sigma's
+    low-rank part B B^T + P P^T; Up, sp : P P^T alone."""
 
     sigma: float
     U: np.ndarray
     s: np.ndarray
-    Vt: np.ndarray | None = None  # B = U diag(s) Vt, B = rows L
-    L: np.ndarray | None = None  # (6, 6) Cov_T = L L^T
+    Vt: np.ndarray | None = None
+    L: np.ndarray | None = None
+    P: np.ndarray | None = None
+    Uc: np.ndarray | None = None
+    sc: np.ndarray | None = None
+    Up: np.ndarray | None = None
+    sp: np.ndarray | None = None
+
+    def solve(self, r: np.ndarray) -> np.ndarray:
+        """Sigma^-1 r (Woodbury), r (n,) or (n, c)."""
+        c = self.Uc.T @ r
+        g = self.sc**2 / (self.sigma**2 + self.sc**2)
+        return (r - self.Uc @ (c * (g[:, None] if r.ndim == 2 else g))) / self.sigma**2
 
     def frame_twist(self, r: np.ndarray) -> np.ndarray:
-        """(6,) the datum frame's twist as best predicted from the residual r (n,)."""
-        z = self.Vt.T @ (self.s / (self.s**2 + self.sigma**2) * (self.U.T @ r))
-        return self.L @ z
+        """(6,) the datum frame's twist as best predicted from the residual r (n,):
+        Cov_T R^T Sigma^-1 r (R the frame rows)."""
+        return self.L @ (self.Vt.T @ (self.s * (self.U.T @ self.solve(r))))
 
     @property
     def n(self) -> int:
@@ -317,15 +375,25 @@ class _Noise:
 
     def whiten(self, y: np.ndarray) -> np.ndarray:
         """Sigma^-1/2 y (dimensionless), along axis 0."""
-        shrink = 1.0 - self.sigma / np.sqrt(self.sigma**2 + self.s**2)
-        c = self.U.T @ y
-        c = c * (shrink[:, None] if y.ndim == 2 else shrink)
-        return (y - self.U @ c) / self.sigma
+        return _whiten(y, self.sigma, self.Uc, self.sc)
+
+    def whiten_points(self, y: np.ndarray) -> np.ndarray:
+        """(sigma^2 I + P P^T)^-1/2 y: the point noise whitened, the datum frame left (the
+        Moran test projects the frame's directions out instead)."""
+        return _whiten(y, self.sigma, self.Up, self.sp)
 
     def frame_part(self, r: np.ndarray) -> np.ndarray:
         """The datum frame's error in r (n,) as best predicted from it (its prior and the
-        point noise): U diag(s^2 / (sigma^2 + s^2)) U^T r, mm."""
-        return self.U @ ((self.s**2 / (self.sigma**2 + self.s**2)) * (self.U.T @ r))
+        point noise): B B^T Sigma^-1 r, mm."""
+        return self.U @ (self.s**2 * (self.U.T @ self.solve(r)))
+
+    def rms_in_frame(self, r: np.ndarray) -> float:
+        """RMS (mm) of r (n,) less its datum frame's error (:meth:`frame_part`): what is
+        left to compare with the point noise sigma. The frame's part is not dropped
+        unseen: :meth:`frame_z` tests it against the frame's covariance. (A correct model
+        leaves RMS ``floor`` on average only: the frame's error is one draw of 6 numbers,
+        whose RMS at the surface was 2.3x its expected value on one cylinder-section part.)"""
+        return float(np.sqrt(np.mean((r - self.frame_part(r)) ** 2)))
 
     @property
     def sigma_d(self) -> float:
@@ -333,79 +401,110 @@ class _Noise:
         return float(np.sqrt(np.sum(self.s**2) / max(self.n, 1)))
 
     @property
+    def sigma_path(self) -> float:
+        """RMS over the points of the path wander's normal part, mm."""
+        return float(np.sqrt(np.sum(self.sp**2) / max(self.n, 1)))
+
+    @property
+    def point_sigma(self) -> float:
+        """The point noise, white and path wander, mm."""
+        return math.hypot(self.sigma, self.sigma_path)
+
+    @property
     def floor(self) -> float:
-        return math.hypot(self.sigma, self.sigma_d)
+        return math.hypot(self.point_sigma, self.sigma_d)
 
     def frame_z(self, r: np.ndarray) -> float:
         """The residual's part in the datum frame's directions against what the frame's
         error explains: chi-square (r dof) turned into a one-sided normal z."""
         if self.s.size == 0:
             return 0.0
-        q = float(np.sum((self.U.T @ r) ** 2 / (self.sigma**2 + self.s**2)))
+        c = self.U.T @ r
+        UP = self.U.T @ self.Up * self.sp
+        M = np.diag(self.sigma**2 + self.s**2) + UP @ UP.T
+        q = float(c @ np.linalg.solve(M, c))
         return float(norm.isf(max(chi2.sf(q, self.s.size), 1e-300)))
 
 
 def datum_frame_covariance(part, points, T_part_tracker: np.ndarray) -> np.ndarray:
     """(6, 6) covariance of the datum frame's twist (part frame: v mm, w rad) from the
-    noise of the datum points: the coarse alignment differentiated by every point's
-    position along its plane's normal (central differences), each point's noise the rms
-    of its plane's fit (unbiased, 3 plane parameters)."""
+    noise of the datum points. The frame depends on the points only through each face's
+    plane: its offset and two tilts (o, a, b), least squares over the face's points with
+    covariance s^2 (M^T M)^-1 (M = [1, p, q], p, q the points' in-plane coordinates). The
+    coarse alignment is differentiated by those 9 plane parameters (central differences:
+    the face's points moved along its normal by o + a p + b q), so the cost does not grow
+    with the points per face. The noise s is pooled over the three faces (one instrument;
+    27 degrees of freedom with 12 points a face instead of 9 for a face alone, whose
+    spread may be unluckily small). Gross outliers the alignment rejected stay out."""
     from cam import se3
     from metrology.align import coarse_align_datums
     from metrology.points import PointSet
 
-    feats = np.array(points.features)
+    feats = np.array(points.features).astype(str)
+    base = coarse_align_datums(points, part.datums)
+    dropped = set(base.rejected)
     # The datum points and a few surface points (the alignment orients each plane away from
     # the other points): the same frame, without carrying a dense scan through every call.
-    datum = np.flatnonzero(np.char.startswith(feats.astype(str), "datum_"))
-    other = np.flatnonzero(~np.char.startswith(feats.astype(str), "datum_"))[:200]
+    datum = np.flatnonzero(np.char.startswith(feats, "datum_"))
+    datum = datum[[points.labels[i] not in dropped for i in datum]]
+    other = np.flatnonzero(~np.char.startswith(feats, "datum_"))[:200]
     keep = np.r_[datum, other]
-    points = PointSet(
-        tuple(points.labels[i] for i in keep),
-        tuple(points.features[i] for i in keep),
-        np.asarray(points.xyz)[keep],
-        None if points.t is None else np.asarray(points.t)[keep],
-        points.frame,
-        points.probe_radius,
-    )
+    labels = tuple(points.labels[i] for i in keep)
+    feats_k = tuple(points.features[i] for i in keep)
+    xyz0 = np.asarray(points.xyz, float)[keep]
+    t = None if points.t is None else np.asarray(points.t)[keep]
     feats = feats[keep]
-    base = coarse_align_datums(points, part.datums)
-    T0 = base.T_part_tracker
-    cov = np.zeros((6, 6))
+    T0 = coarse_align_datums(
+        PointSet(labels, feats_k, xyz0, t, points.frame, points.probe_radius),
+        part.datums,
+        reject=None,
+    ).T_part_tracker
     R_tp = se3.invert(T_part_tracker)[:3, :3]
+    rss = sum(p.centres.rms**2 * p.centres.count for p in base.planes)
+    dof = sum(p.centres.count - 3 for p in base.planes)
+    var = rss / max(dof, 1)
+    cov = np.zeros((6, 6))
     h = 1e-3
     for d in part.datums:
-        fit = next(p for p in base.planes if p.name == d.name)
-        sig = fit.centres.rms * math.sqrt(fit.centres.count / max(fit.centres.count - 3, 1))
+        sel = np.flatnonzero(feats == f"datum_{d.name}")
         n_tr = R_tp @ d.normal  # the plane's normal in the tracker frame
-        for i in np.flatnonzero(feats == f"datum_{d.name}"):
+        P = xyz0[sel] - xyz0[sel].mean(axis=0)
+        e1 = np.linalg.svd(P, full_matrices=False)[2][0]
+        e2 = np.cross(n_tr, e1)
+        M = np.column_stack([np.ones(sel.size), P @ e1, P @ e2])
+        G = np.zeros((6, 3))
+        for j in range(3):
             cols = []
             for sgn in (1, -1):
-                xyz = np.array(points.xyz, float)
-                xyz[i] += sgn * h * n_tr
-                pts = PointSet(
-                    points.labels,
-                    points.features,
-                    xyz,
-                    points.t,
-                    points.frame,
-                    points.probe_radius,
-                )
+                xyz = xyz0.copy()
+                xyz[sel] += sgn * h * M[:, j : j + 1] * n_tr
+                pts = PointSet(labels, feats_k, xyz, t, points.frame, points.probe_radius)
                 T = coarse_align_datums(pts, part.datums, reject=None).T_part_tracker
                 cols.append(se3.log_se3(T @ se3.invert(T0)))
-            g = (cols[0] - cols[1]) / (2 * h)
-            cov += sig**2 * np.outer(g, g)
+            G[:, j] = (cols[0] - cols[1]) / (2 * h)
+        cov += var * G @ np.linalg.inv(M.T @ M) @ G.T
     return cov
 
 
-def _noise(sigma: float, rows: np.ndarray, cov: np.ndarray) -> _Noise:
-    """The noise model for points with frame rows (n, 6) = [n, x x n]."""
+def _whiten(y, sigma, U, s):
+    shrink = 1.0 - sigma / np.sqrt(sigma**2 + s**2)
+    c = U.T @ y
+    c = c * (shrink[:, None] if y.ndim == 2 else shrink)
+    return (y - U @ c) / sigma
+
+
+def _noise(sigma: float, rows: np.ndarray, cov: np.ndarray, P: np.ndarray | None = None):
+    """The noise model for points with frame rows (n, 6) = [n, x x n], the datum frame's
+    covariance cov (6, 6) and the path wander's factor P (n, r) (or None)."""
     w, V = np.linalg.eigh(cov)
     L = V * np.sqrt(np.clip(w, 0, None))
     B = rows @ L
     U, s, Vt = np.linalg.svd(B, full_matrices=False)
     keep = s > 1e-9 * max(s.max(initial=0), 1e-300)
-    return _Noise(float(sigma), U[:, keep], s[keep], Vt[keep], L)
+    P = np.zeros((rows.shape[0], 0)) if P is None else P
+    Uc, sc = _low_rank(np.hstack([B, P]), sigma)
+    Up, sp = _low_rank(P, sigma)
+    return _Noise(float(sigma), U[:, keep], s[keep], Vt[keep], L, P, Uc, sc, Up, sp)
 
 
 @dataclass(frozen=True, eq=False)
@@ -478,11 +577,41 @@ def _solve(
     return _Fit(theta, beta, resid, J, rss, cov, ok, msg)
 
 
-def _moran(resid, weights, X, frame) -> float:
+def _moran(resid, weights, X, frame, noise) -> float:
+    """Residual-corrected Moran Z of ``resid`` with the constant, the frame rows and X
+    projected out, after whitening the point noise: the path wander, correlated along the
+    path, is not a spatial pattern."""
     design = np.column_stack([np.ones(resid.size), frame, X])
     if np.sqrt(np.mean(resid**2)) == 0:
         return 0.0
+    if noise.sp.size:
+        resid, design = noise.whiten_points(resid), noise.whiten_points(design)
     return float(moran_residuals(resid, weights, design).z)
+
+
+def _point_noise(part, cell, model, program, dexels, cache, m, x_s, n_s):
+    """(white sigma mm, path factor P or None) of the measured points. Without a stated
+    path repeatability: the decomposition's random sigma, no P. With it: P at the times
+    the model's cutter generates the points, and the white sigma the decomposition's less
+    the wander's share, but not below the tracker's own noise on the datum faces (pooled
+    plane-fit sigma)."""
+    sigma = float(m.decomposition.sigma)
+    if model.path_noise is None:
+        return sigma, None
+    key = (id(program), tuple(dexels), model.to_toml())
+    pred = cache.get(key)
+    if pred is None:
+        pred = cache[key] = predict(part, program, build_effects(model, part, cell), dexels)
+    run = pred.execution
+    j = generating_samples(part, run.T_part_tool, run.radius, x_s, n_s)
+    P = path_factor(run.context.t[j], n_s, *model.path_noise)
+    planes = m.alignment.coarse.planes if m.alignment.coarse is not None else ()
+    dof = sum(p.centres.count - 3 for p in planes)
+    tracker = (
+        math.sqrt(sum(p.centres.rms**2 * p.centres.count for p in planes) / dof) if dof else 0.0
+    )
+    wander = float(np.sum(P**2)) / max(P.shape[0], 1)
+    return math.sqrt(max(sigma**2 - wander, tracker**2, 0.0625 * sigma**2)), P
 
 
 def _bic(rss_w: float, n: int, k: int) -> float:
@@ -687,6 +816,7 @@ class Diagnosis:
     offset_z: float = 0.0
     confusable: tuple[dict, ...] = ()
     floor: float = float("nan")
+    rms_in_frame: float = float("nan")
     noise: dict = field(default_factory=dict)
     systematic: bool = False
     proposed: str | None = None
@@ -709,6 +839,7 @@ class Diagnosis:
             "z_critical": self.z_critical,
             "offset_z": self.offset_z,
             "floor_mm": self.floor,
+            "rms_in_frame_mm": self.rms_in_frame,
             "noise": self.noise,
             "systematic": self.systematic,
             "proposed": self.proposed,
@@ -740,7 +871,7 @@ def _regions(part, uv, xyz, resid, noise, orient, zc) -> tuple[tuple[dict, ...],
     val = f(U.ravel(), V.ravel())
     B = f.design_matrix(uv[:, 0], uv[:, 1]).toarray()
     G = f.design_matrix(U.ravel(), V.ravel()).toarray()
-    var = np.einsum("ij,jk,ik->i", G, np.linalg.pinv(B.T @ B), G) * dec.sigma**2
+    var = np.clip(np.einsum("ij,jk,ik->i", G, np.linalg.pinv(B.T @ B), G), 0, None) * dec.sigma**2
     # The datum frame's error is a rigid motion of the whole surface: a region fails when
     # the field exceeds the frame's error there too (its variance at the grid point), or
     # when it stands out after the frame's best prediction from the residual is removed.
@@ -804,8 +935,11 @@ def _free_bounds(effects, free):
     return lo.reshape(-1), hi.reshape(-1)
 
 
-def _interval(value, sd, dof, lo, hi):
-    q = float(student_t.ppf(0.975, max(dof, 1)))
+def _interval(value, sd, dof, lo, hi, m=1):
+    """(value, lo95, hi95): simultaneous over the m parameters of one effect (Bonferroni,
+    t quantile 1 - 0.025 / m), so that all of an effect's true values lie inside with at
+    least 95 %: six joint offsets with 95 % each are all inside only 74 % of the time."""
+    q = float(student_t.ppf(1 - 0.025 / max(m, 1), max(dof, 1)))
     return (float(value), float(max(value - q * sd, lo)), float(min(value + q * sd, hi)))
 
 
@@ -905,10 +1039,11 @@ def diagnose(
     if fkey not in cache:
         cache[fkey] = (m, datum_frame_covariance(part, m.points, m.T_part_tracker))
     frame_cov = cache[fkey][1]
-    noise = _noise(float(m.decomposition.sigma), frame_rows, frame_cov)
     lap("measure")
     program = program if program is not None else nominal_program(part, cell)
     lap("program")
+    sigma_w, P = _point_noise(part, cell, model, program, dexels, cache, m, x_s, n_s)
+    noise = _noise(sigma_w, frame_rows, frame_cov, P)
 
     # Model prediction, with the model's "fit" parameters refined by full re-simulation
     # (Gauss-Newton through the contact map; a step that makes the full simulation fit
@@ -962,7 +1097,7 @@ def diagnose(
     predicted = y - base.residual
     resid = base.residual
     weights = inverse_distance_weights(xyz)
-    z0 = _moran(resid, weights, Xf, frame_rows)
+    z0 = _moran(resid, weights, Xf, frame_rows, noise)
     off0 = noise.frame_z(resid)
     systematic = bool(z0 >= Z_CRIT or off0 >= Z_CRIT)
     rss0 = float(resid @ resid)
@@ -972,7 +1107,8 @@ def diagnose(
     for j, (i, k, nm) in enumerate(free):
         p = effects[i].params[k]
         val = effects[i].theta[k] + base.beta[j]
-        fitted[nm] = _interval(val, math.sqrt(max(base.cov[j, j], 0)), dof, *p.bounds)
+        m_i = sum(1 for f in free if f[0] == i)
+        fitted[nm] = _interval(val, math.sqrt(max(base.cov[j, j], 0)), dof, *p.bounds, m_i)
     lap("compare")
 
     orient = _orientation(part, program.tcp_path(), uv, cmap.samples[cmap.index])
@@ -1001,7 +1137,9 @@ def diagnose(
             pc = fit.theta.size
             dof = n - pc - Xf.shape[1]
             params = {
-                p.name: _interval(fit.theta[i], math.sqrt(max(fit.cov[i, i], 0)), dof, *p.bounds)
+                p.name: _interval(
+                    fit.theta[i], math.sqrt(max(fit.cov[i, i], 0)), dof, *p.bounds, pc
+                )
                 for i, p in enumerate(cls.params)
             }
             rss = float(fit.residual @ fit.residual)
@@ -1015,8 +1153,11 @@ def diagnose(
                     "units": {p.name: p.unit for p in cls.params},
                     "bic": _bic(fit.rss_w, n, pc + Xf.shape[1]),
                     "delta_bic": _bic(fit.rss_w, n, pc + Xf.shape[1]) - bic0,
+                    "whitened_rss": fit.rss_w,
+                    "n_params": pc + Xf.shape[1],
                     "rms_after": float(np.sqrt(rss / n)),
-                    "z_after": _moran(fit.residual, weights, fit.jac, frame_rows),
+                    "rms_in_frame_after": noise.rms_in_frame(fit.residual),
+                    "z_after": _moran(fit.residual, weights, fit.jac, frame_rows, noise),
                     "offset_z_after": noise.frame_z(fit.residual),
                     "share": float(max(0.0, 1 - rss / rss0)) if rss0 > 0 else 0.0,
                     "converged": fit.success,
@@ -1060,6 +1201,38 @@ def diagnose(
                     confusable.append(
                         {"pair": (a, b), "correlation": rho, "suggestion": _suggestion(a, b)}
                     )
+        # Confusable by the evidence too, when the best candidate and another both leave no
+        # pattern and either their BIC are within EVIDENCE_BIC (not even positive evidence,
+        # Kass & Raftery) or the other has more parameters and fits no better by the F test
+        # at 5 %: the data cannot tell it from the best. A tilted spindle on a nearly flat
+        # flank cuts like runout plus a frame rotation; six small joint offsets on a short
+        # path move the tool like a tilt.
+        best = ranked[0] if ranked else None
+        fixes = lambda c: c["z_after"] < Z_CRIT and c["offset_z_after"] < Z_CRIT  # noqa: E731
+        for c in ranked[1:] if best is not None and fixes(best) else ():
+            pair = (best["name"], c["name"])
+            extra = c["n_params"] - best["n_params"]
+            dof_c = max(n - c["n_params"], 1)
+            f = (
+                (best["whitened_rss"] - c["whitened_rss"]) / extra / (c["whitened_rss"] / dof_c)
+                if extra > 0
+                else math.inf
+            )
+            close = c["bic"] - best["bic"] < EVIDENCE_BIC
+            no_better = extra > 0 and f < float(f_dist.ppf(0.95, extra, dof_c))
+            if (
+                fixes(c)
+                and (close or no_better)
+                and not any(set(p["pair"]) == set(pair) for p in confusable)
+            ):
+                confusable.append(
+                    {
+                        "pair": pair,
+                        "correlation": None,
+                        "delta_bic": c["bic"] - best["bic"],
+                        "suggestion": _suggestion(*pair),
+                    }
+                )
     lap("identifiability")
 
     verdict, proposed, explained = _verdict(
@@ -1086,11 +1259,15 @@ def diagnose(
         offset_z=off0,
         confusable=tuple(confusable),
         floor=noise.floor,
+        rms_in_frame=noise.rms_in_frame(resid),
         noise={
-            "random_sigma_mm": noise.sigma,
+            "random_sigma_mm": noise.point_sigma,
+            "white_sigma_mm": noise.sigma,
+            "path_sigma_mm": noise.sigma_path,
             "datum_sigma_mm": noise.sigma_d,
-            "floor": "random sigma of the measurement's decomposition, the datum frame's "
-            "error (RMS over the points) in quadrature",
+            "floor": "the point noise (the decomposition's random sigma; with a stated path "
+            "repeatability, white tracker noise and the path wander's normal part) and the "
+            "datum frame's error (RMS over the points) in quadrature",
         },
         systematic=systematic,
         proposed=proposed,
@@ -1130,7 +1307,10 @@ def _checked(top, part, cell, points, model, program, dexels, refine, m, cache, 
         "explanation": _explain(top["name"], cls, {k: v[0] for k, v in params.items()}),
         "bic": _bic(float(rw @ rw), n, len(inner.fitted)),
         "delta_bic": _bic(float(rw @ rw), n, len(inner.fitted)) - (top["bic"] - top["delta_bic"]),
+        "whitened_rss": float(rw @ rw),
+        "n_params": len(inner.fitted),
         "rms_after": inner.rms,
+        "rms_in_frame_after": inner.rms_in_frame,
         "z_after": inner.moran_z,
         "offset_z_after": inner.offset_z,
         "share": float(max(0.0, 1 - rss / rss0)) if rss0 > 0 else 0.0,
@@ -1148,7 +1328,7 @@ def _verdict(systematic, ranked, rss0, noise, n, confusable, z0, off0):
             False,
         )
     # What a correct model would leave: the floor's share of the residual's sum of squares.
-    excess = max(rss0 - n * noise.sigma**2, 1e-300)
+    excess = max(rss0 - n * noise.point_sigma**2, 1e-300)
     for c in ranked:
         if c["delta_bic"] >= 0:
             break
@@ -1233,6 +1413,8 @@ def _text(d: Diagnosis, refit: Refit | None) -> str:
         f"  points          {d.residual.size}",
         f"  residual        RMS {d.rms * um:.1f} um, max |r| {d.max_abs * um:.1f} um, fit "
         f"{d.fit_percent:.1f} %, floor {d.floor * um:.1f} um",
+        f"  in the frame    RMS {d.rms_in_frame * um:.1f} um less the datum frame's "
+        f"estimated error (point noise {d.noise.get('random_sigma_mm', float('nan')) * um:.1f} um)",
         f"  Moran Z         {d.moran_z:.2f} (critical {d.z_critical}); mean offset "
         f"{d.residual.mean() * um:+.1f} um ({d.offset_z:.2f} standard errors)",
     ]
@@ -1254,13 +1436,19 @@ def _text(d: Diagnosis, refit: Refit | None) -> str:
             lines.append(f"  {c['name']}: {c['explanation']}")
             for p, (v, lo, hi) in c["params"].items():
                 lines.append(
-                    f"      {p} = {_fmt(v)} {c['units'][p]} (95 %: {_fmt(lo)} .. {_fmt(hi)})"
+                    f"      {p} = {_fmt(v)} {c['units'][p]} "
+                    f"(95 % simultaneous: {_fmt(lo)} .. {_fmt(hi)})"
                 )
     if d.confusable:
         lines.append("confusable on this measurement plan:")
         for c in d.confusable:
             a, b = c["pair"]
-            lines.append(f"  - {a} / {b} (correlation {c['correlation']:.3f}): {c['suggestion']}")
+            how = (
+                f"correlation {c['correlation']:.3f}"
+                if c["correlation"] is not None
+                else f"BIC {c['delta_bic']:.1f} apart"
+            )
+            lines.append(f"  - {a} / {b} ({how}): {c['suggestion']}")
     if refit is not None:
         lines.append("add and refit:")
         for row in refit.table():

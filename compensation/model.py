@@ -22,8 +22,13 @@ without what only a simulation knows (no seed, tracker, sampling, hidden flags o
 Defaults a model takes from the part and cell: a ``CuttingForce`` without coefficients
 takes the part file's material, a ``JointCompliance`` without compliances the robot
 file's 1/K; a ``"fit"`` parameter starts from those values (else from the parameter's
-default). Non-repeatable effects (``PathRepeatability``) and material scatter are noise,
-not model: the diagnosis measures them as its floor, so a model refuses them.
+default). Material scatter and seeds are noise, not model, so a model refuses them. A
+``PathRepeatability`` entry (``sigma`` mm per axis, optional ``corr_time`` s, both numbers)
+states the robot's path-to-path wander as the user knows it (a repeat test of the path, ISO
+9283): it is not predicted, it enters the diagnosis's noise covariance. Points cut at
+nearly the same instant share the tool's wander, so without it a Moran test reads the
+wander as a spatial pattern (the mean Z of a correct model on the cylinder section moved
+from -0.35 to +0.66 with 5 um of wander).
 
 User effects: a Python file named in ``[plugins] paths`` (every ``Effect`` subclass it
 defines is registered under its class name), or a package declaring entry points in the
@@ -87,6 +92,7 @@ class Model:
     entries: tuple[ModelEffect, ...]
     registry: tuple[type, ...] = field(default=tuple(EFFECTS), repr=False)
     path: Path | None = None
+    path_noise: tuple[float, float] | None = None  # (sigma mm, corr_time s) or None
 
     @property
     def effects(self) -> tuple[str, ...]:
@@ -130,6 +136,10 @@ class Model:
             lines += ["", "[[effect]]", f'type = "{e.type}"']
             for k, v in e.settings + e.values:
                 lines.append(f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v!r}")
+        if self.path_noise is not None:
+            sigma, tau = self.path_noise
+            lines += ["", "[[effect]]", 'type = "PathRepeatability"', f"sigma = {sigma!r}"]
+            lines.append(f"corr_time = {tau!r}")
         return "\n".join(lines) + "\n"
 
 
@@ -178,13 +188,7 @@ def _entry(path: Path, text: str, i: int, table: dict, registry: tuple[type, ...
             path, f"effect[{i}].type", f"must be one of {', '.join(sorted(names))}", where
         )
     if kind in NON_REPEATABLE:
-        raise InputFileError(
-            path,
-            f"effect[{i}].type",
-            f"{kind} is non-repeatable noise, not a model effect (the diagnosis measures it "
-            "as its floor)",
-            where,
-        )
+        return _path_noise(path, text, i, table)
     cls = names[kind]
     params = {p.name: p for p in cls.params}
     values, settings = [], []
@@ -226,6 +230,46 @@ def _entry(path: Path, text: str, i: int, table: dict, registry: tuple[type, ...
     return ModelEffect(kind, tuple(values), tuple(settings))
 
 
+def _path_noise(path: Path, text: str, i: int, table: dict) -> tuple[float, float]:
+    """(sigma mm, corr_time s) of a PathRepeatability entry: numbers, never "fit"."""
+    out = {"sigma": None, "corr_time": 0.5}
+    for key, val in table.items():
+        if key == "type":
+            continue
+        line = line_of_key(text, "effect", key, i)
+        if key not in out:
+            raise InputFileError(
+                path,
+                f"effect[{i}].{key}",
+                "PathRepeatability in a model states the robot's path repeatability: sigma "
+                "(mm) and corr_time (s) only (seeds belong in a world)",
+                line,
+            )
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not val >= 0:
+            raise InputFileError(
+                path,
+                f"effect[{i}].{key}",
+                "needs a number >= 0 (noise is stated, not fitted)",
+                line,
+            )
+        out[key] = float(val)
+    if out["sigma"] is None:
+        raise InputFileError(
+            path,
+            f"effect[{i}].sigma",
+            "PathRepeatability needs sigma (mm)",
+            line_of_key(text, "effect", "type", i),
+        )
+    if out["corr_time"] <= 0:
+        raise InputFileError(
+            path,
+            f"effect[{i}].corr_time",
+            "needs a time > 0 (s)",
+            line_of_key(text, "effect", "corr_time", i),
+        )
+    return (out["sigma"], out["corr_time"])
+
+
 def load_model(path: str | Path) -> Model:
     """Read a ``model.toml``. InputFileError names the file, line and field of any
     problem (unknown effect or parameter, a value outside its bounds, noise settings, a
@@ -261,17 +305,23 @@ def load_model(path: str | Path) -> Model:
             ) from None
     registry = effect_registry(tuple(plugins))
     tables = data.get("effect", [])
-    entries = tuple(_entry(path, text, i, t, registry) for i, t in enumerate(tables))
-    seen = [e.type for e in entries]
+    parsed = [_entry(path, text, i, t, registry) for i, t in enumerate(tables)]
+    entries = tuple(e for e in parsed if isinstance(e, ModelEffect))
+    noise = [e for e in parsed if not isinstance(e, ModelEffect)]
+    if len(noise) > 1:
+        raise InputFileError(path, "effect", "PathRepeatability appears twice")
+    seen = [t.get("type") for t in tables]  # table indices, noise entries included
     for i, name in enumerate(seen):
-        if name in seen[:i]:
+        if name in seen[:i] and name not in NON_REPEATABLE:
             raise InputFileError(
                 path,
                 f"effect[{i}].type",
                 f"{name} appears twice",
                 line_of_key(text, "effect", "type", i),
             )
-    return Model(str(data.get("name", path.stem)), entries, registry, path)
+    return Model(
+        str(data.get("name", path.stem)), entries, registry, path, noise[0] if noise else None
+    )
 
 
 def build_effects(model: Model, part, cell) -> list[Effect]:

@@ -219,7 +219,7 @@ def test_coarse_datum_alignment_with_noise_is_a_good_start(sample_part, rng):
 
 
 def test_one_gross_outlier_on_a_datum_face_is_rejected_not_masked():
-    """Known truth: 12 noisy points per datum face (the default world's plan), one of them
+    """Known truth: 12 noisy points per datum face (the default world's former plan), one of them
     moved 0.5 to 1.5 mm along the face normal. A least-squares plane tilts towards it and
     masks it (it stood at 3.8 robust sigmas on the default world's seed 6); the least-median
     plane and the studentised deleted residual find exactly it, and over 300 clean faces
@@ -249,6 +249,7 @@ def test_one_gross_outlier_on_a_datum_face_is_rejected_not_masked():
     # Through coarse_align_datums on the default world's part that showed it (seed 6:
     # C002 probed 1.3 mm off; the face's least-squares RMS had been 0.35 mm).
     import warnings
+    from dataclasses import replace
     from pathlib import Path
 
     from cam.part import load_part
@@ -262,7 +263,8 @@ def test_one_gross_outlier_on_a_datum_face_is_rejected_not_masked():
         sim = simulate(
             part,
             load_cell(root / "cells" / "kr210-flank.toml"),
-            load_world(root / "worlds" / "default.toml", part),
+            # 12 points a face, as the default world probed them when this was found.
+            replace(load_world(root / "worlds" / "default.toml", part), datum_points=12),
             seed=6,
         )
     datum_outliers = {

@@ -55,7 +55,7 @@ def test_simulated_measurement_files(tmp_path):
     assert pts.frame == "tracker" and pts.probe_radius == 3.0
     assert len(pts.select("surface")) == 25 * 7
     for d in ("A", "B", "C"):
-        assert len(pts.select(f"datum_{d}")) == 12
+        assert len(pts.select(f"datum_{d}")) == 48
     truth = json.loads((out / "truth.json").read_text())
     assert truth["execution"]["converged"]
     assert any(e["hidden"] for e in truth["effects"])
