@@ -32,6 +32,7 @@ bench: setup-test
 	$(BIN)/python -m tests.benchmarks.ilc --update-readme
 	$(BIN)/python -m tests.benchmarks.ident --update-readme
 	$(BIN)/python -m tests.benchmarks.ui --update-readme
+	$(BIN)/python -m tests.benchmarks.diagnose --update-readme
 
 lint: setup
 	$(BIN)/ruff check .

@@ -1199,7 +1199,12 @@ def diagnose(
                 rho = min(_reproduce(P[b], fits[a]), _reproduce(P[a], fits[b]))
                 if rho >= CONFUSABLE:
                     confusable.append(
-                        {"pair": (a, b), "correlation": rho, "suggestion": _suggestion(a, b)}
+                        {
+                            "pair": (a, b),
+                            "kind": "correlated",
+                            "correlation": rho,
+                            "suggestion": _suggestion(a, b),
+                        }
                     )
         # Confusable by the evidence too, when the best candidate and another both leave no
         # pattern and either their BIC are within EVIDENCE_BIC (not even positive evidence,
@@ -1228,6 +1233,7 @@ def diagnose(
                 confusable.append(
                     {
                         "pair": pair,
+                        "kind": "close" if close else "not excluded",
                         "correlation": None,
                         "delta_bic": c["bic"] - best["bic"],
                         "suggestion": _suggestion(*pair),
@@ -1334,12 +1340,16 @@ def _verdict(systematic, ranked, rss0, noise, n, confusable, z0, off0):
             break
         fixes = c["z_after"] < Z_CRIT and c["offset_z_after"] < Z_CRIT
         if fixes:
-            others = [p["pair"] for p in confusable if c["name"] in p["pair"]]
-            note = (
-                " (confusable with "
-                + ", ".join(b if a == c["name"] else a for a, b in others)
-                + ")"
-                if others
+
+            def named(kinds, me=c["name"]):
+                pairs = [p["pair"] for p in confusable if me in p["pair"] and p["kind"] in kinds]
+                return [b if a == me else a for a, b in pairs]
+
+            alike, open_ = named(("correlated", "close")), named(("not excluded",))
+            note = (" (confusable with " + ", ".join(alike) + ")") if alike else ""
+            note += (
+                f" (not excluded, fitting as well with more parameters: {', '.join(open_)})"
+                if open_
                 else ""
             )
             return (
@@ -1443,11 +1453,12 @@ def _text(d: Diagnosis, refit: Refit | None) -> str:
         lines.append("confusable on this measurement plan:")
         for c in d.confusable:
             a, b = c["pair"]
-            how = (
-                f"correlation {c['correlation']:.3f}"
-                if c["correlation"] is not None
-                else f"BIC {c['delta_bic']:.1f} apart"
-            )
+            how = {
+                "correlated": f"correlation {c['correlation'] or 0:.3f}",
+                "close": f"BIC {c.get('delta_bic', 0):.1f} apart",
+                "not excluded": f"the second fits as well with more parameters, BIC "
+                f"{c.get('delta_bic', 0):.1f} worse: not excluded",
+            }[c.get("kind", "correlated")]
             lines.append(f"  - {a} / {b} ({how}): {c['suggestion']}")
     if refit is not None:
         lines.append("add and refit:")

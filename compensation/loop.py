@@ -13,8 +13,9 @@ The non-repeatable floor is what no compensation from one measured part can remo
 - the measured frame's error: the datum planes are probed with noise, so every measured
   part sits in a slightly wrong frame; the rigid-motion part of measured minus true error
   over the same ``floor_runs`` parts, less what the probing noise alone puts into six
-  fitted coordinates, gives its RMS at the surface (rms_frame; 8 to 40 um over the default
-  world's four floor parts of the blade, RMS 23 um). It is smooth, so the compensation
+  fitted coordinates, gives its RMS at the surface (rms_frame; over the default world's
+  four floor parts 10.7 um RMS on the blade, 11.2 um on the cylinder section, with 48
+  points a datum face; 23 um with 12). It is smooth, so the compensation
   mirrors it, and it changes with every part;
 - the measurement noise carried into the compensation: a field of p coefficients fitted to
   n points with random sigma s has an RMS error of about s sqrt(p / n).

@@ -101,14 +101,21 @@ def compensate_path(
     field: Field,
     previous: ToolPath | None = None,
     *,
-    grid: tuple[int, int] = (20, 10),
+    grid: tuple[int, int] = (40, 10),
     check_grid: tuple[int, int] = (40, 8),
     region: tuple[tuple[float, float], tuple[float, float]] | None = None,
     depth_range: tuple[float, float] = PAPER_RADIAL_DEPTH,
+    fit_tol: float = 1e-3,
 ) -> CompensatedPath:
     """Move the envelope of ``previous`` (the path that was cut and measured; default the
     nominal path, planned here) by -``field`` (that cut's systematic error) on a ``grid``
-    (the paper's 20 x 10) of the design surface. ``region`` ((u0, u1), (v0, v1)) is where
+    of the design surface: 40 x 10, twice the paper's 20 x 10 along the cut. Each
+    compensation starts from the last fit, and between 20 target columns its envelope
+    rippled by +-20 um and on the cylinder section grew a bump of 0.35 mm at the second
+    compensation; the third folded the axis curves' ends and cut 2.9 mm deep between the
+    targets. With 40 columns the envelope stays smooth. ``fit_tol`` (mm) stops the minimax
+    fit once every target is that close: 1 um, far below what the measured field is known
+    to (the nominal path's fit goes to 0.1 um). ``region`` ((u0, u1), (v0, v1)) is where
     the field was measured (default: the whole domain); beyond it the field is held at
     its value on the region's edge rather than extrapolated.
 
@@ -146,6 +153,7 @@ def compensate_path(
             targets=targets,
             initial_axis=previous.fit.axis,
             leads_of=previous.cl,
+            tol=fit_tol,
         )
     found = [str(w.message) for w in caught if issubclass(w.category, ToolPathWarning)]
     chk, prev = path.check, previous.check

@@ -561,8 +561,8 @@ def test_acceptance_hidden_effect_ranked_first_covered_and_refit_to_the_floor():
     assert n >= 30
     # Measured: 26/30 first, 24/30 covered, 26/30 at the floor (25/30 by the plain RMS); the
     # issue asks for 90 % of each, not met yet. The misranked are low-magnitude tilts and
-    # joint offsets taken for runout or tilt, 3 of the 4 reported as confusable with the
-    # first (29/30 ranked first or so reported). These bounds guard the level.
+    # joint offsets taken for runout or tilt, 3 of the 4 reported as confusable with or not
+    # excluded by the first (29/30 ranked first or so reported). These bounds guard it.
     assert first >= 0.8 * n, rows
     assert covered >= 0.75 * n, rows
     assert fixed >= 0.8 * n, rows

@@ -75,7 +75,8 @@ def test_compensation_is_relative_to_the_path_that_was_cut():
         same = compensate_path(part, lambda u, v: np.zeros_like(u), first.path)
         more = compensate_path(part, lambda u, v: np.full_like(u, 0.05), first.path)
     c1, c0, c2 = first.path.check.error, same.path.check.error, more.path.check.error
-    assert np.abs(c0 - c1).max() < 0.002
+    # Two chordal tolerances (1 um each) and what the refit leaves at its targets.
+    assert np.abs(c0 - c1).max() < 0.002 + same.path.fit.objective
     np.testing.assert_allclose(c2 - c1, -0.05, atol=0.005)
     for lead, ref in ((0, 1), (-1, -2)):
         a, b = first.path.cl.axis, more.path.cl.axis

@@ -55,11 +55,19 @@ def run(n: int) -> dict:
     t0 = time.perf_counter()
     d = diagnose(part, cell, sim.points, model, program=program)
     t_diag = time.perf_counter() - t0
+    # The peer: one full simulation of the model (execution and cut), what every function
+    # evaluation of a brute-force candidate fit would cost instead of the contact map.
+    from compensation.diagnose import predict
+
+    t0 = time.perf_counter()
+    predict(part, program, build_effects(model, part, cell))
+    t_full = time.perf_counter() - t0
     return {
         "points": int(d.residual.size),
         "program_s": round(t_prog, 2),
         "simulate_s": round(t_sim, 2),
         "diagnose_s": round(t_diag, 2),
+        "full_simulation_s": round(t_full, 2),
         "stages_s": d.timings,
         "top": d.candidates[0]["name"] if d.candidates else None,
         "verdict": d.verdict[:80],
@@ -70,9 +78,31 @@ def run(n: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, nargs="+", default=[175, 100_000])
+    ap.add_argument("--update-readme", action="store_true")
     args = ap.parse_args()
+    rows = []
     for n in args.points:
-        print(json.dumps(run(n)))
+        r = run(n)
+        rows.append(r)
+        print(json.dumps(r))
+    lines = [
+        "| points | diagnosis (s) | goal (s) | measure / predict / candidates (s) | one full "
+        "simulation (s) | ranked first | verdict |",
+        "|---:|---:|---:|---|---:|---|---|",
+    ]
+    for r in rows:
+        st = r["stages_s"]
+        goal = 10 if r["points"] <= 1000 else 60
+        lines.append(
+            f"| {r['points']} | {r['diagnose_s']:.1f} | {goal} | {st.get('measure', 0):.1f} / "
+            f"{st.get('predict', 0):.1f} / {st.get('candidates', 0):.1f} | "
+            f"{r['full_simulation_s']:.1f} | {r['top']} | {r['verdict'][:60]}... |"
+        )
+    lines.append("")
+    lines.append(f"Measured on {rows[0]['machine']} (`python -m tests.benchmarks.diagnose`).")
+    from tests.benchmarks.readme import publish
+
+    publish("diagnose", "\n".join(lines), args.update_readme)
 
 
 if __name__ == "__main__":

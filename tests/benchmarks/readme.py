@@ -13,3 +13,10 @@ def update_readme(name: str, table: str) -> None:
     text = README.read_text()
     i, j = text.index(start) + len(start), text.index(end)
     README.write_text(text[:i] + "\n" + table + "\n" + text[j:])
+
+
+def publish(name: str, table: str, update: bool) -> None:
+    """Print a benchmark's table and, when ``update``, write it into the README."""
+    print(table)
+    if update:
+        update_readme(name, table)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import publish
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -103,10 +103,7 @@ def main(argv: list[str] | None = None) -> None:
         print(lines[-1], flush=True)
     lines.append("")
     lines.append(f"Envelope check of the xiong2020-blade path: {len(t)} interpolated poses.")
-    table = "\n".join(lines)
-    print(table)
-    if args.update_readme:
-        update_readme("toolpath", table)
+    publish("toolpath", "\n".join(lines), args.update_readme)
 
 
 if __name__ == "__main__":
