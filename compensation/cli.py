@@ -545,13 +545,16 @@ def _run_loop(p: Part, cell_file, world_file, iterations, floor_runs, out: Path,
             )
     files = write_loop(res, out)
     click.echo(f"closed loop on {p.name} in world {world.name} ({cell.robot.name})")
-    click.echo("  it  mean|e| um  max|e| um  RMS um  measured mean um  Moran Z  patches")
+    click.echo(
+        "  it  mean|e| um  max|e| um  RMS um  measured mean um  Moran Z  frame out  rigid z  "
+        "patches"
+    )
     first = res.iterations[0]
     for it in res.iterations:
         click.echo(
             f"  {it.index:2d}  {it.mean_abs * 1000:10.1f}  {it.max_abs * 1000:9.1f}  "
             f"{it.rms * 1000:6.1f}  {it.measured_mean_abs * 1000:16.1f}  {it.moran_z:7.2f}  "
-            f"{it.patches:7d}"
+            f"{it.moran_z_frame:9.2f}  {it.rigid_z:7.2f}  {it.patches:7d}"
         )
     last = res.iterations[-1]
     click.echo(

@@ -79,6 +79,8 @@ class Iteration:
     features: np.ndarray
     measurement: Measurement
     warnings: tuple[str, ...]
+    moran_z_frame: float = float("nan")  # the same test with the frame's signatures out
+    rigid_z: float = float("nan")  # the rigid-motion part against the frame's covariance
 
     def row(self) -> dict:
         return {
@@ -89,6 +91,8 @@ class Iteration:
             "measured_mean_abs_mm": self.measured_mean_abs,
             "measured_max_abs_mm": self.measured_max_abs,
             "moran_z": self.moran_z,
+            "moran_z_frame_out": self.moran_z_frame,
+            "rigid_z": self.rigid_z,
             "patches": self.patches,
         }
 
@@ -109,6 +113,29 @@ def _systematic_z(m: Measurement) -> float:
     e = m.error[m.valid]
     w = inverse_distance_weights(m.centres[m.valid])
     return float(moran_residuals(e - e.mean(), w, np.ones((e.size, 1))).z)
+
+
+def frame_free_tests(part: Part, m: Measurement) -> tuple[float, float]:
+    """(Moran Z, rigid z) of the measured errors with the datum frame's error taken out of
+    the test, as the diagnosis takes it (:mod:`compensation.diagnose`): the residual-
+    corrected Moran Z with the constant and the six rigid-motion signatures of the frame
+    projected out, and the errors' part along those signatures against what the frame's
+    covariance (from the datum points' noise) explains, as a one-sided z. The frame's error
+    is a smooth rigid motion of about 10 um at the surface, so the plain test finds it as
+    "structure" however well the part was cut; a rigid error of the part itself larger than
+    the frame's error still shows in the rigid z."""
+    from compensation.diagnose import _moran, _noise, datum_frame_covariance
+
+    ok = m.valid
+    c = m.centres[ok]
+    n = part.surface.normals(m.u[ok], m.v[ok])
+    rows = np.column_stack([n, np.cross(c, n)])
+    e = m.error[ok]
+    noise = _noise(
+        float(m.decomposition.sigma), rows, datum_frame_covariance(part, m.points, m.T_part_tracker)
+    )
+    z = _moran(e - e.mean(), inverse_distance_weights(c), np.zeros((e.size, 0)), rows, noise)
+    return float(z), float(noise.frame_z(e - e.mean()))
 
 
 def frame_error_field(part: Part, m: Measurement, truth: np.ndarray) -> np.ndarray:
@@ -202,6 +229,7 @@ def closed_loop(
                 sim.cut.error_at(FEATURE_POINTS),
                 m,
                 (),
+                *frame_free_tests(part, m),
             )
         )
         if k == iterations:

@@ -23,6 +23,7 @@ from cam.plan import ToolPath, plan_tool_path
 from cam.toolpath import ToolPathWarning
 
 __all__ = [
+    "FIT_WARN",
     "PAPER_RADIAL_DEPTH",
     "CompensatedPath",
     "CompensationWarning",
@@ -33,6 +34,7 @@ __all__ = [
 
 PAPER_RADIAL_DEPTH = (0.0, 0.5)
 # mm: the compensation cuts of the paper (its Table 1)
+FIT_WARN = 0.05  # mm: a compensated fit this far from a target is reported
 
 Field = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -170,6 +172,13 @@ def compensate_path(
         found.append(
             f"the compensated radial depth runs from {radial.min():.3f} to {radial.max():.3f} "
             f"mm, outside the {lo:g} to {hi:g} mm the paper compensated with"
+        )
+    if path.fit.objective > FIT_WARN:
+        # The fit's stall test calls a fit that stopped improving converged: say when the
+        # envelope it stopped at is far from the targets.
+        found.append(
+            f"the compensated envelope misses its targets by up to {path.fit.objective:.3f} "
+            "mm: a ruled envelope cannot follow this field"
         )
     for msg in found:
         warnings.warn(msg, CompensationWarning, stacklevel=2)

@@ -113,20 +113,23 @@ def write_loop_report(out_dir: str | Path, res) -> Path:
         f"# Closed loop: {res.part.name}",
         "",
         "| iteration | mean \\|e\\| (um) | max \\|e\\| (um) | RMS (um) "
-        "| measured mean \\|e\\| (um) | Moran Z | patches |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        "| measured mean \\|e\\| (um) | Moran Z | Moran Z, frame out | rigid z | patches |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for it in its:
         lines.append(
             f"| {it.index} | {it.mean_abs * 1000:.1f} | {it.max_abs * 1000:.1f} | "
             f"{it.rms * 1000:.1f} | {it.measured_mean_abs * 1000:.1f} | {it.moran_z:.2f} | "
-            f"{it.patches} |"
+            f"{it.moran_z_frame:.2f} | {it.rigid_z:.2f} | {it.patches} |"
         )
     floor = f"{res.floor * 1000:.1f} um" if np.isfinite(res.floor) else "not computed"
     lines += [
         "",
         f"Non-repeatable floor (mean |e|): {floor}. Truth over the probed region; measured "
-        "in the datum frame.",
+        "in the datum frame. Moran Z: the corrected test of the measured errors about their "
+        "mean; frame out: the same with the datum frame's six rigid-motion signatures "
+        "projected out; rigid z: the errors' rigid-motion part against what the frame's "
+        "error explains (one-sided; critical value 2.33 for all three).",
         "",
         "![loop](loop.png)",
         "",

@@ -61,6 +61,16 @@ def test_compensated_envelope_moves_by_minus_the_field():
         compensate_path(part, lambda u, v: np.full_like(u, -0.4), nominal)
 
 
+def test_a_field_no_ruled_envelope_can_follow_is_reported():
+    """A step of 0.2 mm across the flank height (v): a straight cutter cannot bend along
+    its ruling, so the fit stalls about 0.1 mm from its targets and says so."""
+    part = load_part(XIONG)
+    nominal = plan_tool_path(part, check_grid=(40, 8))
+    with pytest.warns(CompensationWarning, match="misses its targets"):
+        comp = compensate_path(part, lambda u, v: 0.1 * np.sign(v - 0.5), nominal)
+    assert comp.path.fit.objective > 0.05
+
+
 def test_compensation_is_relative_to_the_path_that_was_cut():
     """A compensation moves the envelope of the path that was cut: a zero measured error
     leaves a compensated path's envelope where it was (to the chordal tolerance), however
@@ -178,6 +188,30 @@ def test_frame_error_field_recovers_an_injected_rigid_error():
     # six coordinates fitted to ~170 points: the noise leaves about 0.015 sqrt(6/170) RMS
     assert np.sqrt(np.mean((got - want) ** 2)) < 3 * 0.015 * np.sqrt(6 / want.size)
     assert np.sqrt(np.mean(want**2)) > 0.005
+
+    # The loop's frame-free tests on known truth (white noise 15 um): the frame's error as
+    # the datum points' noise makes it (a draw of its covariance) is structure to the
+    # plain Moran test but not to the frame-free one nor to the rigid z; six times that is
+    # beyond the frame (rigid z); a wave along the cut is structure to both Moran tests,
+    # and a broad bump, which the rigid signatures of the curved blade partly take in, is
+    # found by the rigid z.
+    from compensation.diagnose import datum_frame_covariance
+    from compensation.loop import _systematic_z, frame_free_tests
+
+    rows = np.column_stack([n, np.cross(m.centres, n)])
+    cov = datum_frame_covariance(part, m.points, m.T_part_tracker)
+    frame = rows @ np.random.default_rng(8).multivariate_normal(np.zeros(6), cov)
+    z_frame, rigid_z = frame_free_tests(part, replace(m, error=frame + noise))
+    assert z_frame < 2.33 and rigid_z < 2.33
+    z_frame, rigid_z = frame_free_tests(part, replace(m, error=6 * frame + noise))
+    assert _systematic_z(replace(m, error=6 * frame + noise)) >= 2.33
+    assert z_frame < 2.33 and rigid_z >= 2.33
+    wave = 0.02 * np.sin(4 * np.pi * m.u)
+    z_frame, _ = frame_free_tests(part, replace(m, error=wave + noise))
+    assert z_frame >= 2.33
+    bump = 0.03 * np.exp(-(((m.u - 0.5) / 0.12) ** 2))
+    z_frame, rigid_z = frame_free_tests(part, replace(m, error=bump + noise))
+    assert max(z_frame, rigid_z) >= 2.33
 
 
 def test_loop_cuts_the_program_that_program_fn_returns():

@@ -98,11 +98,16 @@ def main(argv: list[str] | None = None) -> None:
             runs[jobs] = time.perf_counter() - t0
             failed = [r for r in res.rows if r["status"] != "ok"]
             print(f"batch --jobs {jobs}: {runs[jobs]:.1f} s, {len(failed)} failed", flush=True)
+    from cam.part import load_part
+    from compensation.world import load_world
+
+    datum = 3 * load_world(WORLD, load_part(PART)).datum_points  # three faces
     table = "\n".join(
         [
             f"Measured by `make bench` on {platform.machine()}, Python "
             f"{platform.python_version()}, {time.strftime('%Y-%m-%d')}; xiong2020-blade, "
-            "175 surface points + 36 datum points per file, kr210-flank cell; load average "
+            f"175 surface points + {datum} datum points per file, kr210-flank cell; "
+            "load average "
             f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the end.",
             "",
             "| what | time | per file |",
