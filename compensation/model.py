@@ -179,7 +179,11 @@ def effect_registry(plugins: tuple[type, ...] = ()) -> tuple[type, ...]:
     return tuple(by_name.values())
 
 
-def _entry(path: Path, text: str, i: int, table: dict, registry: tuple[type, ...]) -> ModelEffect:
+def _entry(
+    path: Path, text: str, i: int, table: dict, registry: tuple[type, ...]
+) -> ModelEffect | tuple[float, float]:
+    """One [[effect]] table: a ModelEffect, or (sigma, corr_time) for a stated path
+    repeatability."""
     kind = table.get("type")
     names = {c.__name__: c for c in registry}
     where = line_of_key(text, "effect", "type", i)
@@ -309,7 +313,13 @@ def load_model(path: str | Path) -> Model:
     entries = tuple(e for e in parsed if isinstance(e, ModelEffect))
     noise = [e for e in parsed if not isinstance(e, ModelEffect)]
     if len(noise) > 1:
-        raise InputFileError(path, "effect", "PathRepeatability appears twice")
+        second = [i for i, t in enumerate(tables) if t.get("type") in NON_REPEATABLE][1]
+        raise InputFileError(
+            path,
+            f"effect[{second}].type",
+            "PathRepeatability appears twice",
+            line_of_key(text, "effect", "type", second),
+        )
     seen = [t.get("type") for t in tables]  # table indices, noise entries included
     for i, name in enumerate(seen):
         if name in seen[:i] and name not in NON_REPEATABLE:

@@ -116,6 +116,12 @@ def load_model_text(text: str, tmp=None):
         ('[[effect]]\ntype = "PathRepeatability"\n', "effect[0].sigma", 5),
         ('[[effect]]\ntype = "PathRepeatability"\nsigma = "fit"\n', "effect[0].sigma", 6),
         ('[[effect]]\ntype = "PathRepeatability"\nsigma = 0.005\nseed = 3\n', "effect[0].seed", 7),
+        (
+            '[[effect]]\ntype = "PathRepeatability"\nsigma = 0.005\n'
+            '[[effect]]\ntype = "PathRepeatability"\nsigma = 0.004\n',
+            "effect[1].type",
+            8,
+        ),
         ('[[effect]]\ntype = "ToolWear"\nspeed = 1\n', "effect[0].speed", 6),
         ("seed = 3\n", "seed", 4),
     ],
