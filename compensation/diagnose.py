@@ -76,12 +76,12 @@ from scipy.stats import f as f_dist
 from scipy.stats import t as student_t
 
 from cam import atomic
-from cam.cutsim import dexel_cylinder_entry, simulate_cut
+from cam.cutsim import dexel_cylinder_entry
 from compensation.model import NON_REPEATABLE, Model, build_effects, load_model
 from metrology.decompose import decompose
 from metrology.moran import inverse_distance_weights, moran_residuals
 from metrology.report import measure
-from robotprog.execution import Engagement, ExecutionContext, execute
+from robotprog.execution import Engagement, ExecutionContext
 
 __all__ = [
     "CHECK_BIC",
@@ -140,18 +140,9 @@ def predict(part, program, effects, dexels=(200, 30)) -> Prediction:
     (``execution.converged`` tells whether the force coupling converged)."""
     # A world does not insist on convergence of the deflection / depth coupling either
     # (the tool leaving the material makes the fixed point cycle); the diagnosis reports it.
-    run = execute(program, part, effects)
-    T = run.T_part_tool
-    cut = simulate_cut(
-        part.surface,
-        T[:, :3, 3],
-        -T[:, :3, 2],
-        run.radius,
-        part.tool.flute_length,
-        grid=tuple(dexels),
-        allowance=part.cutting.radial_depth,
-    )
-    return Prediction(run, cut)
+    from compensation.world import machine
+
+    return Prediction(*machine(part, program, effects, dexels))
 
 
 # --- the linear contact map ---------------------------------------------------------------

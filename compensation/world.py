@@ -31,7 +31,15 @@ from robotprog.execution import Execution, execute
 from robotprog.ik import solve_path
 from robotprog.program import build_program
 
-__all__ = ["World", "WorldEffect", "load_world", "reseeded", "simulate", "write_simulation"]
+__all__ = [
+    "World",
+    "WorldEffect",
+    "load_world",
+    "machine",
+    "reseeded",
+    "simulate",
+    "write_simulation",
+]
 
 WORLD_SCHEMA = "robomill-world"
 _BY_NAME = {cls.__name__: cls for cls in EFFECTS}
@@ -206,6 +214,23 @@ def reseeded(world: World, seed: int) -> World:
     return replace(world, seed=seed, effects=tuple(effects))
 
 
+def machine(part: Part, program, effects, dexels) -> tuple[Execution, CutResult]:
+    """Execute ``program`` under ``effects`` and simulate the cut of a fresh blank on a
+    ``dexels`` (n_u, n_v) grid: (execution, cut)."""
+    run = execute(program, part, effects)
+    T = run.T_part_tool
+    cut = simulate_cut(
+        part.surface,
+        T[:, :3, 3],
+        -T[:, :3, 2],
+        run.radius,
+        part.tool.flute_length,
+        grid=tuple(dexels),
+        allowance=part.cutting.radial_depth,
+    )
+    return run, cut
+
+
 def simulate(part: Part, cell: Cell, world: World, program=None, seed: int | None = None):
     """Machine a fresh blank of ``part`` in ``cell`` under ``world`` with ``program``
     (default: the nominal path's) and probe it. ``seed`` replaces the world's seed, so
@@ -216,18 +241,7 @@ def simulate(part: Part, cell: Cell, world: World, program=None, seed: int | Non
     if program is None:
         cl = plan_tool_path(part, check_grid=(40, 8)).cl
         program = build_program(cell, cl, solve_path(cell, cl.tip, cl.axis))
-    prog = program
-    run = execute(prog, part, [w.effect for w in world.effects])
-    T = run.T_part_tool
-    cut = simulate_cut(
-        part.surface,
-        T[:, :3, 3],
-        -T[:, :3, 2],
-        run.radius,
-        part.tool.flute_length,
-        grid=world.dexels,
-        allowance=part.cutting.radial_depth,
-    )
+    run, cut = machine(part, program, [w.effect for w in world.effects], world.dexels)
     # Contact points of the probing plan on the machined surface (the error field between
     # dexels is bilinear), and on the datum planes; world frame for the tracker.
     u, v = sampling_grid(part.surface, *world.plan)
