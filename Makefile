@@ -16,9 +16,13 @@ setup-test:
 demo: setup
 	$(BIN)/robomill demo -o $(OUT)
 
+# The suite runs in TEST_WORKERS processes (pytest-xdist, one test file per worker so a
+# file's fixtures are built once); TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= auto
+
 test: setup-test
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: setup-test
 	$(BIN)/python -m tests.benchmarks.distance --update-readme
