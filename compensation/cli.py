@@ -31,6 +31,7 @@ SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 DEMO_PART = SAMPLES / "xiong2020-blade" / "part.toml"
 DEMO_CELL = SAMPLES / "cells" / "kr210-flank.toml"
 DEFAULT_WORLD = SAMPLES / "worlds" / "default.toml"
+DEMO_MODEL = SAMPLES / "models" / "load-tested.toml"  # the demo loop's compensation model
 # The demo's diagnosis: the nominal model's cell with one effect hidden from it.
 DEMO_DIAGNOSIS_WORLD = DEFAULT_WORLD.with_name("one-hidden.toml")
 
@@ -504,21 +505,43 @@ def simulate(part, cell_file, world_file, out_dir):
     help="Cut the nominal program's ILC-corrected version first (learned on the dynamic "
     "model, 3 iterations).",
 )
+@click.option(
+    "--model",
+    "model_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Model file (robomill-model): each compensation is divided by the model's gain, "
+    "its change of error per change of the envelope (cutting deeper deflects more). "
+    "Default: mirror the measured field as it is.",
+)
 @out_option(Path("out"), "Files go to OUT/<part name>/loop/.")
-def loop(part, cell_file, world_file, iterations, floor_runs, ilc, out_dir):
+def loop(part, cell_file, world_file, iterations, floor_runs, ilc, model_file, out_dir):
     """Closed loop in simulation: cut, probe, align, decompose, compensate, cut again."""
     p = load_part(part)
-    _run_loop(p, cell_file, world_file, iterations, floor_runs, out_dir / p.name / "loop", ilc=ilc)
+    _run_loop(
+        p,
+        cell_file,
+        world_file,
+        iterations,
+        floor_runs,
+        out_dir / p.name / "loop",
+        ilc=ilc,
+        model_file=model_file,
+    )
 
 
-def _run_loop(p: Part, cell_file, world_file, iterations, floor_runs, out: Path, ilc=None) -> None:
+def _run_loop(
+    p: Part, cell_file, world_file, iterations, floor_runs, out: Path, ilc=None, model_file=None
+) -> None:
     """The closed loop of ``p``, its files in ``out`` and its table on the screen."""
     from compensation.loop import closed_loop, write_loop
+    from compensation.model import load_model
     from compensation.world import load_world
     from robotprog.cell import load_cell
 
     cell = load_cell(cell_file)
     world = load_world(world_file, p)
+    model = None if model_file is None else load_model(model_file)
     program_fn = None
     if ilc is not None:
         from compensation.ilc_run import corrected_program
@@ -542,9 +565,11 @@ def _run_loop(p: Part, cell_file, world_file, iterations, floor_runs, out: Path,
                 floor_runs=floor_runs,
                 progress=progress,
                 program_fn=program_fn,
+                model=model,
             )
     files = write_loop(res, out)
-    click.echo(f"closed loop on {p.name} in world {world.name} ({cell.robot.name})")
+    how = "" if model is None else f", compensation scaled by model {model.name}"
+    click.echo(f"closed loop on {p.name} in world {world.name} ({cell.robot.name}){how}")
     click.echo(
         "  it  mean|e| um  max|e| um  RMS um  measured mean um  Moran Z  frame out  rigid z  "
         "patches"
@@ -556,6 +581,9 @@ def _run_loop(p: Part, cell_file, world_file, iterations, floor_runs, out: Path,
             f"{it.rms * 1000:6.1f}  {it.measured_mean_abs * 1000:16.1f}  {it.moran_z:7.2f}  "
             f"{it.moran_z_frame:9.2f}  {it.rigid_z:7.2f}  {it.patches:7d}"
         )
+    if model is not None:
+        gains = ", ".join(f"{it.model_gain:.3f}" for it in res.iterations[:-1])
+        click.echo(f"  model gain (error change per envelope change) by iteration: {gains}")
     last = res.iterations[-1]
     click.echo(
         f"  mean |e| {(1 - last.mean_abs / first.mean_abs):.1%} lower, max |e| "
@@ -744,7 +772,7 @@ def demo(out_dir: Path, part: Path | None) -> None:
     click.echo("")
     _program(p, DEMO_CELL, tp.cl, out_dir / p.name)
     click.echo("")
-    _run_loop(p, DEMO_CELL, DEFAULT_WORLD, 2, 4, out_dir / p.name / "loop")
+    _run_loop(p, DEMO_CELL, DEFAULT_WORLD, 2, 4, out_dir / p.name / "loop", model_file=DEMO_MODEL)
     click.echo("")
     from compensation.diagnose_cli import demo_diagnosis
 

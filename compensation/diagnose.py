@@ -593,9 +593,18 @@ def _point_noise(part, cell, model, program, dexels, cache, m, x_s, n_s):
     pred = cache.get(key)
     if pred is None:
         pred = cache[key] = predict(part, program, build_effects(model, part, cell), dexels)
-    run = pred.execution
+    return wander_noise(part, m, pred.execution, model.path_noise, x_s, n_s)
+
+
+def wander_noise(part, m, run, path_noise, x_s, n_s):
+    """(white sigma mm, path factor P) of measured points x_s, n_s (k, 3) that the
+    execution ``run`` cut, under a path repeatability ``path_noise`` (sigma mm, corr_time
+    s): P at the times its cutter generates the points, and the white sigma the
+    decomposition's less the wander's share, but not below the tracker's own noise on the
+    datum faces (pooled plane-fit sigma)."""
+    sigma = float(m.decomposition.sigma)
     j = generating_samples(part, run.T_part_tool, run.radius, x_s, n_s)
-    P = path_factor(run.context.t[j], n_s, *model.path_noise)
+    P = path_factor(run.context.t[j], n_s, *path_noise)
     planes = m.alignment.coarse.planes if m.alignment.coarse is not None else ()
     dof = sum(p.centres.count - 3 for p in planes)
     tracker = (

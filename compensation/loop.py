@@ -26,13 +26,13 @@ absolute value of a normal error of that RMS.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from cam.part import Part
 from cam.plan import plan_tool_path
-from compensation.mirror import compensate_path
+from compensation.mirror import compensate_path, compensate_with_response
 from compensation.world import World, simulate
 from metrology.moran import inverse_distance_weights, moran_residuals
 from metrology.report import Measurement, measure
@@ -43,11 +43,15 @@ from robotprog.program import build_program
 __all__ = [
     "COMPENSATION_PATCHES",
     "FEATURE_POINTS",
+    "GAIN_ERROR",
     "Iteration",
     "LoopResult",
     "closed_loop",
     "frame_error_field",
+    "frame_free_tests",
     "non_repeatable_floor",
+    "rigid_filter",
+    "rigid_signature",
     "same_configuration",
     "write_loop",
 ]
@@ -57,6 +61,10 @@ __all__ = [
 # on the default world's first compensated xiong blade the test kept rejecting up to
 # 6 x 6 patches, and mirroring that field made the next cut diverge.
 COMPENSATION_PATCHES = 4
+
+# Relative error of an applied correction: the share of it the next cut may not follow
+# (the model's gain or the plain mirror's assumption of 1 are not known better).
+GAIN_ERROR = 0.1
 
 # The paper's 15 feature points (its Table 2): u in {0.2, ..., 1.0} x v in {0.2, 0.5, 0.8}.
 FEATURE_POINTS = np.array([(u, v) for u in (0.2, 0.4, 0.6, 0.8, 1.0) for v in (0.2, 0.5, 0.8)])
@@ -81,6 +89,8 @@ class Iteration:
     warnings: tuple[str, ...]
     moran_z_frame: float = float("nan")  # the same test with the frame's signatures out
     rigid_z: float = float("nan")  # the rigid-motion part against the frame's covariance
+    model_gain: float = float("nan")  # the model's error change per envelope change (model=)
+    rigid_share: float = float("nan")  # share of the measured rigid part mirrored (filter)
 
     def row(self) -> dict:
         return {
@@ -94,6 +104,8 @@ class Iteration:
             "moran_z_frame_out": self.moran_z_frame,
             "rigid_z": self.rigid_z,
             "patches": self.patches,
+            "model_gain": self.model_gain if np.isfinite(self.model_gain) else None,
+            "rigid_share": self.rigid_share if np.isfinite(self.rigid_share) else None,
         }
 
 
@@ -115,7 +127,7 @@ def _systematic_z(m: Measurement) -> float:
     return float(moran_residuals(e - e.mean(), w, np.ones((e.size, 1))).z)
 
 
-def frame_free_tests(part: Part, m: Measurement) -> tuple[float, float]:
+def frame_free_tests(part: Part, m: Measurement, wander=None) -> tuple[float, float]:
     """(Moran Z, rigid z) of the measured errors with the datum frame's error taken out of
     the test, as the diagnosis takes it (:mod:`compensation.diagnose`): the residual-
     corrected Moran Z with the constant and the six rigid-motion signatures of the frame
@@ -123,19 +135,110 @@ def frame_free_tests(part: Part, m: Measurement) -> tuple[float, float]:
     covariance (from the datum points' noise) explains, as a one-sided z. The frame's error
     is a smooth rigid motion of about 10 um at the surface, so the plain test finds it as
     "structure" however well the part was cut; a rigid error of the part itself larger than
-    the frame's error still shows in the rigid z."""
-    from compensation.diagnose import _moran, _noise, datum_frame_covariance
+    the frame's error still shows in the rigid z.
+
+    ``wander`` (execution, (sigma mm, corr_time s)): the robot's path-to-path wander as a
+    model states it (``PathRepeatability``) and the execution whose times it runs on.
+    It is noise too, not error left to compensate: on a 15 mm blade cut in 7 s it moves
+    the whole part almost rigidly (the machining noise was 7 um RMS on xiong2020-blade),
+    so without it the rigid z reads the wander as a rigid error. It enters both tests'
+    covariance as in the diagnosis (:func:`compensation.diagnose.wander_noise`)."""
+    from compensation.diagnose import _moran, _noise
+
+    rows, sigma, P, cov = _noise_terms(part, m, wander)
+    e = m.error[m.valid]
+    noise = _noise(sigma, rows, cov, P)
+    z = _moran(
+        e - e.mean(),
+        inverse_distance_weights(m.centres[m.valid]),
+        np.zeros((e.size, 0)),
+        rows,
+        noise,
+    )
+    return float(z), float(noise.frame_z(e - e.mean()))
+
+
+def _noise_terms(part: Part, m: Measurement, wander=None):
+    """(rows (k, 6), white sigma mm, path factor P (k, r) or None, frame covariance (6, 6))
+    of the k valid points of ``m``: the rigid-motion signatures [n, c x n] of the ball
+    centres c, and the noise of the measured errors (see :func:`frame_free_tests`)."""
+    from compensation.diagnose import datum_frame_covariance, wander_noise
 
     ok = m.valid
-    c = m.centres[ok]
     n = part.surface.normals(m.u[ok], m.v[ok])
-    rows = np.column_stack([n, np.cross(c, n)])
-    e = m.error[ok]
-    noise = _noise(
-        float(m.decomposition.sigma), rows, datum_frame_covariance(part, m.points, m.T_part_tracker)
-    )
-    z = _moran(e - e.mean(), inverse_distance_weights(c), np.zeros((e.size, 0)), rows, noise)
-    return float(z), float(noise.frame_z(e - e.mean()))
+    rows = np.column_stack([n, np.cross(m.centres[ok], n)])
+    sigma, P = float(m.decomposition.sigma), None
+    if wander is not None:
+        x_s = part.surface.evaluate(m.u[ok], m.v[ok])
+        sigma, P = wander_noise(part, m, wander[0], wander[1], x_s, n)
+    return rows, sigma, P, datum_frame_covariance(part, m.points, m.T_part_tracker)
+
+
+def rigid_signature(part: Part, theta: np.ndarray):
+    """The field (callable on (u, v), mm) of a rigid motion theta = (v mm, w rad) (6,) of
+    the part: n . v + (S x n) . w on the design surface S with normals n."""
+
+    def f(u, v):
+        u, v = np.asarray(u, float), np.asarray(v, float)
+        S = part.surface.evaluate(u.ravel(), v.ravel())
+        n = part.surface.normals(u.ravel(), v.ravel())
+        return (n @ theta[:3] + np.cross(S, n) @ theta[3:]).reshape(u.shape)
+
+    return f
+
+
+def rigid_filter(
+    part: Part,
+    m: Measurement,
+    field,
+    prior: np.ndarray | None,
+    wander=None,
+    gain_error: float = GAIN_ERROR,
+):
+    """One Kalman step on the rigid-motion part of the systematic field, so that the loop
+    does not mirror each part's noise into the next one.
+
+    The field's rigid part r = X^+ f (X the six signatures at the measured points) is the
+    part's rigid error plus what does not repeat: the measured frame's error (its
+    covariance from the datum points), the path wander and the white noise. On a small
+    part these are nearly rigid (on xiong2020-blade the machining noise is 7 um RMS and
+    the frame's error 11 um, both moving the 15 mm flank almost rigidly), and a loop that
+    mirrors r whole adds one part's noise to the next: the rigid z stayed near 5 after two
+    compensations. ``prior`` is the covariance (6, 6) of the rigid error left by the
+    compensations so far (None before the first: everything measured is mirrored). The
+    gain K = prior (prior + R)^-1 mirrors K r; the rest is taken out of the field. The
+    error left has covariance (I - K) prior (R after the first), plus ``gain_error``^2
+    times ((K r)(K r)^T + (K r)^T R^-1 (K r) / 6 R) for the share of the applied correction
+    the cut does not follow: along it, and as large again in every direction of the noise,
+    since the cut's gain varies over the part (without the second term the plain mirror's
+    9 % gain error on the blade was taken for noise: its second cut came out at 13.6 um
+    mean |e|, against 8.9 without the filter and 9.7 with it).
+    Returns (field less (I - K) r, posterior covariance, trace share of K)."""
+    rows, sigma, P, cov = _noise_terms(part, m, wander)
+    ok = m.valid
+    pinv = np.linalg.pinv(rows)
+    r = pinv @ np.asarray(field(m.u[ok], m.v[ok]), float)
+    A = pinv * sigma
+    R = cov + A @ A.T
+    if P is not None:
+        B = pinv @ P
+        R = R + B @ B.T
+    if prior is None:
+        K, post = np.eye(6), R
+    else:
+        K = prior @ np.linalg.inv(prior + R)
+        post = (np.eye(6) - K) @ prior
+    applied = K @ r
+    # The cut may follow the correction by a share off by gain_error, along the correction
+    # and (the gain varies over the part) as much again spread like the noise.
+    size = float(applied @ np.linalg.solve(R, applied)) / 6
+    post = post + gain_error**2 * (np.outer(applied, applied) + size * R)
+    held = rigid_signature(part, r - applied)
+
+    def shrunk(u, v):
+        return np.asarray(field(u, v), float) - held(u, v)
+
+    return shrunk, 0.5 * (post + post.T), float(np.trace(K) / 6)
 
 
 def frame_error_field(part: Part, m: Measurement, truth: np.ndarray) -> np.ndarray:
@@ -189,6 +292,7 @@ def closed_loop(
     max_patches: int = COMPENSATION_PATCHES,
     progress=None,
     program_fn=None,
+    model=None,
 ) -> LoopResult:
     """Run the loop: the nominal cut, then up to ``iterations`` compensated ones; it stops
     early when a compensated cut measures worse than the one before (``floor_runs``
@@ -198,19 +302,53 @@ def closed_loop(
     stage. ``program_fn`` (RobotProgram -> RobotProgram) replaces the nominal program
     before the first cut, e.g. by its ILC-corrected one
     (:func:`compensation.ilc_run.corrected_program`); the compensated programs are built
-    from their paths as before, so it acts on the first cut and the floor only."""
+    from their paths as before, so it acts on the first cut and the floor only.
+
+    ``model`` (a :class:`compensation.model.Model`, its "fit" parameters at their starting
+    values) makes each compensation model-based: the mirrored field is divided by the
+    model's gain, its change of error per change of envelope about the path that was cut
+    (:func:`compensation.mirror.compensate_with_response`). Without it the field is
+    mirrored as measured. A model's ``PathRepeatability`` enters the frame-free tests as
+    noise (:func:`frame_free_tests`). Either way the field's rigid-motion part passes a
+    Kalman filter first (:func:`rigid_filter`): after the first compensation, what is
+    left of it is mostly one part's frame error and wander, which should not be mirrored
+    into the next part whole."""
     say = progress or (lambda _msg: None)
     nominal = plan_tool_path(part, check_grid=(40, 8))
     ik0 = solve_path(cell, nominal.cl.tip, nominal.cl.axis)
+
+    def program_of(path):
+        phi, q0 = same_configuration(nominal.cl, ik0, path.cl)
+        ik = solve_path(cell, path.cl.tip, path.cl.axis, phi=phi, q0=q0)
+        return build_program(cell, path.cl, ik)
+
+    response = None
+    if model is not None:
+        from compensation.diagnose import predict
+        from compensation.model import build_effects
+
+        effects = build_effects(model, part, cell)
+
+        def response_of_program(prog):
+            cut = predict(part, prog, effects).cut
+            return lambda u, v: cut.error_at(np.column_stack([u, v]))
+
+        def response(path):
+            return response_of_program(program_of(path))
+
+    wander = None
     program = build_program(cell, nominal.cl, ik0)
     if program_fn is not None:
         say("corrected program")
         program = program_fn(program)
+    if model is not None and model.path_noise is not None:
+        # The wander runs on the cut's clock: the first program's times serve every cut.
+        wander = (predict(part, program, effects).execution, model.path_noise)
     rms_machining = rms_frame = np.nan
     if floor_runs >= 2:
         say("non-repeatable floor")
         rms_machining, rms_frame = non_repeatable_floor(part, cell, world, program, floor_runs)
-    path, its = nominal, []
+    path, its, prior = nominal, [], None
     for k in range(iterations + 1):
         say(f"iteration {k}: cut and probe")
         sim = simulate(part, cell, world, program, seed=world.seed + k)
@@ -229,7 +367,7 @@ def closed_loop(
                 sim.cut.error_at(FEATURE_POINTS),
                 m,
                 (),
-                *frame_free_tests(part, m),
+                *frame_free_tests(part, m, wander),
             )
         )
         if k == iterations:
@@ -242,13 +380,19 @@ def closed_loop(
         say(f"iteration {k}: compensate")
         ok = m.valid
         region = ((m.u[ok].min(), m.u[ok].max()), (m.v[ok].min(), m.v[ok].max()))
+        field, prior, share = rigid_filter(part, m, m.decomposition.field, prior, wander)
+        its[-1] = replace(its[-1], rigid_share=share)
         # Each cut's field moves the envelope of the path that was cut (see compensate_path).
-        comp = compensate_path(part, m.decomposition.field, path, region=region)
+        if response is None:
+            comp = compensate_path(part, field, path, region=region)
+        else:
+            say(f"iteration {k}: model-based compensation")
+            mc = compensate_with_response(part, field, path, response, region=region)
+            comp = mc.compensated
+            its[-1] = replace(its[-1], model_gain=mc.gain)
         its[-1] = _with_warnings(its[-1], comp.warnings)
         path = comp.path
-        cl = path.cl
-        phi, q0 = same_configuration(nominal.cl, ik0, cl)
-        program = build_program(cell, cl, solve_path(cell, cl.tip, cl.axis, phi=phi, q0=q0))
+        program = program_of(path)
     last = its[-1].measurement
     s, n = last.decomposition.sigma, int(last.valid.sum())
     p = last.decomposition.history[-1].rank
@@ -280,8 +424,6 @@ def same_configuration(ref_cl, ref_ik, cl) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _with_warnings(it: Iteration, found: tuple[str, ...]) -> Iteration:
-    from dataclasses import replace
-
     return replace(it, warnings=found)
 
 
@@ -327,7 +469,8 @@ def write_loop(res: LoopResult, out_dir) -> list:
     out = Path(out_dir)
     rows = res.table()
     keys = list(rows[0])
-    csv = "\n".join([",".join(keys)] + [",".join(f"{r[k]}" for k in keys) for r in rows])
+    cells = [["" if r[k] is None else f"{r[k]}" for k in keys] for r in rows]
+    csv = "\n".join([",".join(keys)] + [",".join(c) for c in cells])
     first, last = res.iterations[0].features, res.iterations[-1].features
     feat = ["u,v,before_mm,after_mm,improvement_pct"] + [
         f"{u:g},{v:g},{b:.6f},{a:.6f},{100 * (1 - abs(a) / max(abs(b), 1e-12)):.1f}"

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -27,9 +27,12 @@ __all__ = [
     "PAPER_RADIAL_DEPTH",
     "CompensatedPath",
     "CompensationWarning",
+    "ModelCompensation",
     "compensate_path",
+    "compensate_with_response",
     "envelope_offset",
     "mirror_points",
+    "response_gain",
 ]
 
 PAPER_RADIAL_DEPTH = (0.0, 0.5)
@@ -88,14 +91,18 @@ class CompensatedPath:
         }
 
 
-def envelope_offset(path: ToolPath, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def envelope_offset(
+    path: ToolPath, u: np.ndarray, v: np.ndarray, extend: float = 0.0
+) -> np.ndarray:
     """Signed offset (k,) mm of the cutter envelope of ``path`` from the design surface at
-    the parameters u, v : (k,), + where it leaves material (the envelope check's sign)."""
+    the parameters u, v : (k,), + where it leaves material (the envelope check's sign).
+    ``extend`` (mm) lengthens the cutter at both ends: the offset of its cylindrical
+    flank even where a point lies beyond the end face."""
     part = path.part
     R, L = part.tool.radius, part.tool.flute_length
     X = part.surface.evaluate(np.asarray(u, float), np.asarray(v, float))
     t, a = interpolate_poses(path.cl.tip, path.cl.axis, L, float(np.sqrt(8 * R * 1e-4)))
-    return swept_distance(X, t, a, R, L)
+    return swept_distance(X, t - extend * a, a, R, L + 2 * extend)
 
 
 def compensate_path(
@@ -140,7 +147,11 @@ def compensate_path(
         warnings.simplefilter("always", ToolPathWarning)
         if previous is None:
             previous = plan_tool_path(part, grid=grid, check_grid=check_grid)
-        c = envelope_offset(previous, U, V)
+        # The flank's offset, also where a design point lies beyond the cutter's end face:
+        # along the tip curve a compensated cutter that slid along its axis otherwise
+        # reports the distance to its end edge, and the targets there step by up to
+        # 0.3 mm (the second compensation of twisted-blade then missed them by 0.1 mm).
+        c = envelope_offset(previous, U, V, extend=part.tool.radius)
 
         # Beyond the region the field is held at its edge value: targets over the whole
         # surface keep the axis curves from drifting where nothing was measured.
@@ -183,3 +194,104 @@ def compensate_path(
     for msg in found:
         warnings.warn(msg, CompensationWarning, stacklevel=2)
     return CompensatedPath(path, targets, radial, predicted, tuple(found))
+
+
+Response = Callable[[ToolPath], Field]
+
+
+@dataclass(frozen=True, eq=False)
+class ModelCompensation:
+    """A mirror compensation divided by a model's gain.
+
+    compensated : the compensated path (its ``predicted``: the error expected after the
+    recut, the measured field plus the gain times the envelope's change); gain : the
+    model's change of machined error per change of envelope (1 where the cut only moves
+    with the envelope, below 1 where cutting deeper deflects the tool more and gives part
+    of the change back)."""
+
+    compensated: CompensatedPath
+    gain: float
+
+
+def _moved(part: Part, previous: ToolPath, by: Field) -> ToolPath:
+    """``previous`` with its envelope moved by -``by`` (a probe path: no warnings)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CompensationWarning)
+        return compensate_path(part, by, previous).path
+
+
+def response_gain(
+    part: Part,
+    previous: ToolPath,
+    response: Response,
+    measured: Field,
+    *,
+    probe: float = 0.1,
+    grid: tuple[int, int] = (30, 8),
+    region: tuple[tuple[float, float], tuple[float, float]] | None = None,
+    gain_range: tuple[float, float] = (0.3, 1.2),
+) -> float:
+    """A model's change of machined error per change of envelope, about the cut that was
+    measured. ``response(path)`` is the model's error field (callable on (u, v), mm) of the
+    cut of ``path``; ``measured`` the measured error of the cut of ``previous``.
+
+    The model does not know the robot's errors, so on ``previous`` it engages the blank
+    elsewhere than the real cut did (on xiong2020-blade the real cut took 0.69 mm where
+    the plan says 0.3), and about a compensated path it may even cut air. So it is asked
+    about a path that puts its own cut where the measured one came out: ``previous``
+    moved by the measured error less the model's, e - M(previous). There the model's cut
+    takes the real radial depth. Then that path is moved ``probe`` mm deeper everywhere,
+    and the median over a ``grid`` over ``region`` of (change of the model's error) /
+    (change of the envelope) is the gain, clipped to ``gain_range``; dexels the model
+    left uncut, and points the probe moved less than half its size, are left out."""
+    (u0, u1), (v0, v1) = part.surface.domain if region is None else region
+    U, V = (
+        a.ravel()
+        for a in np.meshgrid(
+            np.linspace(u0, u1, grid[0]), np.linspace(v0, v1, grid[1]), indexing="ij"
+        )
+    )
+    m_prev = response(previous)
+
+    def to_measured(u, v):  # the field that moves the model's cut onto the measured one
+        uu, vv = np.clip(u, u0, u1), np.clip(v, v0, v1)
+        return np.nan_to_num(np.asarray(m_prev(uu, vv), float) - measured(uu, vv))
+
+    here = _moved(part, previous, to_measured)
+    deeper = _moved(part, here, lambda u, _v: np.full(np.shape(u), probe))
+    R = part.tool.radius
+    dc = envelope_offset(deeper, U, V, extend=R) - envelope_offset(here, U, V, extend=R)
+    dm = np.asarray(response(deeper)(U, V), float) - np.asarray(response(here)(U, V), float)
+    ok = np.isfinite(dm) & (np.abs(dc) > probe / 2)
+    if not ok.any():
+        raise ValueError("the model's cut did not respond to the probe: no gain")
+    return float(np.clip(np.median(dm[ok] / dc[ok]), *gain_range))
+
+
+def compensate_with_response(
+    part: Part,
+    field: Field,
+    previous: ToolPath,
+    response: Response,
+    *,
+    region: tuple[tuple[float, float], tuple[float, float]] | None = None,
+    **kw,
+) -> ModelCompensation:
+    """Mirror ``field`` (the measured systematic error of the cut of ``previous``) divided
+    by the model's gain (:func:`response_gain`): the plain mirror assumes the error stays
+    where it was when the envelope moves, but cutting deeper raises the force and the
+    deflection. On twisted-blade only 58 % of the first compensation's envelope change
+    came back as a change of the error. The measurement gives the error, the model only
+    how the cut answers a change. ``kw`` go to :func:`compensate_path`."""
+    g = response_gain(part, previous, response, field, region=region)
+
+    def scaled(u, v):
+        return np.asarray(field(u, v), float) / g
+
+    comp = compensate_path(part, scaled, previous, region=region, **kw)
+    chk, prev = comp.path.check, previous.check
+    Uc, Vc = np.meshgrid(chk.u, chk.v, indexing="ij")
+    e_s = np.asarray(field(Uc.ravel(), Vc.ravel()), float)
+    # The error after the recut: what was measured plus the gain times the envelope's change.
+    predicted = np.where(np.isfinite(comp.predicted), e_s + g * (chk.error - prev.error), np.nan)
+    return ModelCompensation(replace(comp, predicted=predicted), g)

@@ -130,6 +130,15 @@ def write_loop_report(out_dir: str | Path, res) -> Path:
         "mean; frame out: the same with the datum frame's six rigid-motion signatures "
         "projected out; rigid z: the errors' rigid-motion part against what the frame's "
         "error explains (one-sided; critical value 2.33 for all three).",
+    ]
+    gains = [f"{it.model_gain:.3f}" for it in its if np.isfinite(it.model_gain)]
+    if gains:
+        lines += [
+            "",
+            "Each compensation was divided by the model's gain (its change of error per "
+            f"change of the envelope), by iteration: {', '.join(gains)}.",
+        ]
+    lines += [
         "",
         "![loop](loop.png)",
         "",

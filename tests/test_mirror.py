@@ -11,7 +11,14 @@ from cam.distance import signed_distance
 from cam.part import load_part
 from cam.plan import plan_tool_path
 from compensation.loop import FEATURE_POINTS, closed_loop, same_configuration
-from compensation.mirror import CompensationWarning, compensate_path, mirror_points
+from compensation.mirror import (
+    CompensationWarning,
+    compensate_path,
+    compensate_with_response,
+    envelope_offset,
+    mirror_points,
+    response_gain,
+)
 from compensation.world import load_world
 from robotprog.cell import load_cell
 from robotprog.ik import solve_path
@@ -97,6 +104,52 @@ def test_compensation_is_relative_to_the_path_that_was_cut():
         assert np.linalg.norm(d_lead - d_ref) <= turn * 50 + 1e-6  # lead <= 50 mm away
 
 
+def _linear_response(gain):
+    """A cut whose error is gain x the envelope's offset plus a fixed field (mm): the
+    closed form the model-based compensation must invert."""
+
+    def response(path):
+        return lambda u, v: gain * envelope_offset(path, u, v) + 0.02 * np.sin(3 * u)
+
+    return response
+
+
+def test_model_gain_is_recovered_and_divides_the_mirror():
+    """With a cut that gives back 40 % of every envelope change (gain 0.6), the gain is
+    found from the probe, and the compensation divided by it leaves the predicted error
+    near zero, where the plain mirror leaves 40 % of the field."""
+    part = load_part(XIONG)
+    nominal = plan_tool_path(part, check_grid=(40, 8))
+    resp = _linear_response(0.6)
+    field = lambda u, v: 0.08 + 0.04 * u  # noqa: E731  (mm, undercut)
+    np.testing.assert_allclose(response_gain(part, nominal, resp, field), 0.6, rtol=1e-9)
+    mc = compensate_with_response(part, field, nominal, resp)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CompensationWarning)
+        plain = compensate_path(part, field, nominal)
+    rng = np.random.default_rng(8)
+    u, v = rng.uniform(0.05, 0.95, 300), rng.uniform(0.05, 0.95, 300)
+    base = resp(nominal)(u, v)
+
+    def after(path):  # measured error plus the cut's change, as the model has it
+        return field(u, v) + resp(path)(u, v) - base
+
+    assert np.abs(after(mc.compensated.path)).max() < 0.005
+    np.testing.assert_allclose(after(plain.path), 0.4 * field(u, v), atol=0.005)
+    # The reported prediction is that same closed form on the check grid.
+    c = mc.compensated.path.check
+    U, V = np.meshgrid(c.u, c.v, indexing="ij")
+    want = field(U.ravel(), V.ravel()) + 0.6 * (c.error - nominal.check.error)
+    np.testing.assert_allclose(mc.compensated.predicted, want, atol=1e-12)
+
+
+def test_a_model_whose_cut_does_not_respond_is_refused():
+    part = load_part(XIONG)
+    nominal = plan_tool_path(part, check_grid=(40, 8))
+    with pytest.raises(ValueError, match="did not respond"):
+        response_gain(part, nominal, lambda path: lambda u, v: np.full(np.shape(u), np.nan), _field)
+
+
 def test_same_configuration_keeps_the_reference_rotation():
     part = load_part(XIONG)
     cell = load_cell(CELL)
@@ -144,11 +197,14 @@ def test_loop_cli_writes_the_iteration_table(tmp_path):
             "1",
             "--floor-runs",
             "2",
+            "--model",
+            str(ROOT / "samples" / "models" / "load-tested.toml"),
             "-o",
             str(tmp_path),
         ],
     )
     assert res.exit_code == 0, res.output
+    assert "compensation scaled by model load-tested" in res.output
     out = tmp_path / "xiong2020-blade" / "loop"
     rows = (out / "loop.csv").read_text().splitlines()
     assert rows[0].startswith("iteration,mean_abs_mm") and len(rows) == 3
@@ -158,6 +214,11 @@ def test_loop_cli_writes_the_iteration_table(tmp_path):
 
     summary = json.loads((out / "loop.json").read_text())
     assert summary["floor_mm"] > 0 and len(summary["iterations"]) == 2
+    # The blade's cut gives back about a tenth of an envelope change (the model's force
+    # and compliance); the last cut is not compensated, so it has no gain.
+    gains = [it["model_gain"] for it in summary["iterations"]]
+    assert 0.8 < gains[0] < 0.97 and gains[1] is None
+    assert f"{gains[0]:.3f}" in res.output
     assert (out / "loop.png").read_bytes()[:4] == b"\x89PNG"
     md = (out / "loop.md").read_text()
     assert md.count("\n| 0 |") == 1 and "![loop](loop.png)" in md and md.count("%") == 15
@@ -214,6 +275,57 @@ def test_frame_error_field_recovers_an_injected_rigid_error():
     assert max(z_frame, rigid_z) >= 2.33
 
 
+def test_frame_free_tests_take_the_stated_path_wander_as_noise():
+    """Known truth: measured errors = a draw of the path wander a model states (15 um,
+    0.5 s, on the times the nominal program cuts the points) + a draw of the frame's error
+    + white noise. On the 15 mm blade the wander moves the part almost rigidly: read as
+    error it fails the rigid z; stated as noise it does not, while a larger rigid error
+    is still found."""
+    from dataclasses import replace
+
+    from compensation.diagnose import (
+        datum_frame_covariance,
+        nominal_program,
+        predict,
+        wander_noise,
+    )
+    from compensation.loop import frame_free_tests
+    from compensation.model import build_effects, load_model
+    from compensation.world import simulate
+    from metrology.report import measure
+
+    part, cell = load_part(XIONG), load_cell(CELL)
+    world = load_world(WORLD, part)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = simulate(part, cell, world)
+        m = measure(part, sim.points, max_patches=4)
+    model = load_model(ROOT / "samples" / "models" / "nominal.toml")
+    run = predict(part, nominal_program(part, cell), build_effects(model, part, cell)).execution
+    ok = m.valid
+    n = part.surface.normals(m.u, m.v)
+    x_s = part.surface.evaluate(m.u[ok], m.v[ok])
+    wander = (run, (0.015, 0.5))
+    _, P = wander_noise(part, m, run, wander[1], x_s, n[ok])
+    rng = np.random.default_rng(12)
+    path = np.zeros(len(n))
+    path[ok] = P @ rng.normal(size=P.shape[1])
+    rows = np.column_stack([n, np.cross(m.centres, n)])
+    cov = datum_frame_covariance(part, m.points, m.T_part_tracker)
+    frame = rows @ rng.multivariate_normal(np.zeros(6), cov)
+    noise = rng.normal(0, 0.01, len(n))
+    e = path + frame + noise
+    assert frame_free_tests(part, replace(m, error=e))[1] >= 2.33
+    z_frame, rigid_z = frame_free_tests(part, replace(m, error=e), wander)
+    assert z_frame < 2.33 and rigid_z < 2.33
+    # On one part a rigid error is told from the wander only where it is larger than the
+    # wander's own rigid part: 2.5 times that is found.
+    X = rows[ok]
+    rigid_rms = lambda y: np.sqrt(np.mean((X @ np.linalg.lstsq(X, y[ok])[0]) ** 2))  # noqa: E731
+    big = frame * 2.5 * rigid_rms(path) / rigid_rms(frame)
+    assert frame_free_tests(part, replace(m, error=e + big), wander)[1] >= 2.33
+
+
 def test_loop_cuts_the_program_that_program_fn_returns():
     """The hook for an ILC- or tracker-corrected program: the loop cuts what program_fn
     returns. A 0.2 mrad turn of joint 1 moves the tool about 0.5 mm sideways at the KR 210's
@@ -234,3 +346,58 @@ def test_loop_cuts_the_program_that_program_fn_returns():
         moved = closed_loop(part, cell, world, iterations=0, floor_runs=0, program_fn=turned)
     assert len(seen) == 1
     assert abs(moved.iterations[0].mean_abs - plain.iterations[0].mean_abs) > 0.05
+
+
+def test_loop_names_a_bad_model_file(tmp_path):
+    from click.testing import CliRunner
+
+    from compensation.cli import main
+
+    bad = tmp_path / "model.toml"
+    bad.write_text('format = "robomill-model"\nversion = 1\n[[effect]]\ntype = "Bogus"\n')
+    args = ["loop", str(XIONG), "--cell", str(CELL), "-o", str(tmp_path), "--model", str(bad)]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code != 0 and "Traceback" not in res.output
+    assert f"{bad}:4: effect[0].type: must be one of" in res.output
+
+
+def test_rigid_filter_mirrors_the_kalman_share_of_the_rigid_part():
+    """Closed forms of one Kalman step on the field's rigid part: before any compensation
+    everything is mirrored; with a prior equal to the measurement's noise covariance R
+    half of it is (K = R (2R)^-1), the non-rigid part is untouched, and the posterior is
+    R / 2 plus the applied correction's gain-error term."""
+    from compensation.loop import GAIN_ERROR, _noise_terms, rigid_filter, rigid_signature
+    from compensation.world import simulate
+    from metrology.report import measure
+
+    part = load_part(XIONG)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = simulate(part, load_cell(CELL), load_world(WORLD, part))
+        m = measure(part, sim.points, max_patches=4)
+    theta = np.array([0.004, -0.006, 0.01, 3e-4, -2e-4, 1e-4])  # mm, rad
+    rigid = rigid_signature(part, theta)
+
+    def field(u, v):
+        return rigid(u, v) + 0.01 * np.sin(6 * np.asarray(u))
+
+    ok = m.valid
+    rows, sigma, _, cov = _noise_terms(part, m)
+    pinv = np.linalg.pinv(rows)
+    R = cov + sigma**2 * pinv @ pinv.T
+    r = pinv @ field(m.u[ok], m.v[ok])
+    # The signature on the design surface is the rows' on the ball centres (c x n = S x n).
+    np.testing.assert_allclose(pinv @ rigid(m.u[ok], m.v[ok]), theta, rtol=1e-3, atol=1e-7)
+    f0, post0, share0 = rigid_filter(part, m, field, None)
+    u, v = np.random.default_rng(3).uniform(0.05, 0.95, (2, 50))
+    np.testing.assert_allclose(f0(u, v), field(u, v), atol=1e-15)
+    assert share0 == 1.0
+
+    def q(a):  # the gain-error term of an applied correction a
+        return GAIN_ERROR**2 * (np.outer(a, a) + a @ np.linalg.solve(R, a) / 6 * R)
+
+    np.testing.assert_allclose(post0, R + q(r), rtol=1e-9)
+    f1, post1, share1 = rigid_filter(part, m, field, R)
+    np.testing.assert_allclose(f1(u, v), field(u, v) - rigid_signature(part, r / 2)(u, v))
+    assert share1 == pytest.approx(0.5)
+    np.testing.assert_allclose(post1, R / 2 + q(r / 2), rtol=1e-9)
