@@ -538,6 +538,7 @@ def _run_loop(
     from compensation.model import load_model
     from compensation.world import load_world
     from robotprog.cell import load_cell
+    from robotprog.ik import IKError
 
     cell = load_cell(cell_file)
     world = load_world(world_file, p)
@@ -557,16 +558,21 @@ def _run_loop(
 
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            res = closed_loop(
-                p,
-                cell,
-                world,
-                iterations,
-                floor_runs=floor_runs,
-                progress=progress,
-                program_fn=program_fn,
-                model=model,
-            )
+            try:
+                res = closed_loop(
+                    p,
+                    cell,
+                    world,
+                    iterations,
+                    floor_runs=floor_runs,
+                    progress=progress,
+                    program_fn=program_fn,
+                    model=model,
+                )
+            except IKError as exc:
+                raise InputFileError(cell_file, "", str(exc)) from None
+            except ValueError as exc:  # an effect that cannot act, a model without a gain
+                raise InputFileError(model_file or world_file, "", str(exc)) from None
     files = write_loop(res, out)
     how = "" if model is None else f", compensation scaled by model {model.name}"
     click.echo(f"closed loop on {p.name} in world {world.name} ({cell.robot.name}){how}")
