@@ -16,10 +16,13 @@ __all__ = [
     "adjoint",
     "apply",
     "exp_se3",
+    "exp_se3_many",
     "from_rotation_translation",
     "hat",
     "invert",
     "log_se3",
+    "log_se3_many",
+    "relative_twists",
     "rotation_angle",
 ]
 
@@ -70,6 +73,51 @@ def log_se3(T: np.ndarray) -> np.ndarray:
     w = Rotation.from_matrix(T[:3, :3]).as_rotvec()
     v = np.linalg.solve(_left_jacobian(w), T[:3, 3])
     return np.concatenate([v, w])
+
+
+def _left_jacobians(w: np.ndarray) -> np.ndarray:
+    """Left Jacobians (N, 3, 3) of SO(3) at the rotation vectors w (N, 3)."""
+    th = np.linalg.norm(w, axis=1)
+    W = np.zeros((len(w), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W -= np.transpose(W, (0, 2, 1))
+    small = th < 1e-8
+    ts = np.where(small, 1.0, th)
+    a = np.where(small, 0.5, (1 - np.cos(ts)) / ts**2)
+    b = np.where(small, 1 / 6.0, (ts - np.sin(ts)) / ts**3)
+    return np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
+
+
+def exp_se3_many(xi: np.ndarray) -> np.ndarray:
+    """Transforms (N, 4, 4) of twists xi (N, 6): :func:`exp_se3` row by row, vectorised."""
+    xi = np.asarray(xi, dtype=float).reshape(-1, 6)
+    w = xi[:, 3:]
+    T = np.zeros((len(xi), 4, 4))
+    T[:, :3, :3] = Rotation.from_rotvec(w).as_matrix()
+    T[:, :3, 3] = (_left_jacobians(w) @ xi[:, :3, None])[..., 0]
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def log_se3_many(T: np.ndarray) -> np.ndarray:
+    """Twists (N, 6) of transforms T (N, 4, 4): :func:`log_se3` row by row, vectorised
+    (the kinematic effects take one per program sample, thousands per evaluation)."""
+    T = np.asarray(T, dtype=float)
+    w = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
+    v = np.linalg.solve(_left_jacobians(w), T[:, :3, 3, None])[..., 0]
+    return np.concatenate([v, w], axis=1)
+
+
+def relative_twists(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
+    """Twists (N, 6) of Ta Tb^-1 for transforms Ta, Tb (N, 4, 4): the left twist from each
+    pose of Tb to the same row of Ta."""
+    Ra, Rb = Ta[:, :3, :3], Tb[:, :3, :3]
+    R = Ra @ np.transpose(Rb, (0, 2, 1))
+    T = np.zeros_like(Ta, dtype=float)
+    T[:, :3, :3] = R
+    T[:, :3, 3] = Ta[:, :3, 3] - (R @ Tb[:, :3, 3, None])[..., 0]
+    T[:, 3, 3] = 1.0
+    return log_se3_many(T)
 
 
 def adjoint(T: np.ndarray) -> np.ndarray:

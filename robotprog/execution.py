@@ -73,7 +73,7 @@ def compose_poses(T_nominal: np.ndarray, twists: list[np.ndarray]) -> np.ndarray
     tool-pose effects, in order."""
     T = np.array(T_nominal, float)
     for xi in twists:
-        T = np.array([se3.exp_se3(x) @ Ti for x, Ti in zip(xi, T, strict=True)])
+        T = se3.exp_se3_many(xi) @ T
     return T
 
 

@@ -112,7 +112,7 @@ class RobotProgram:
         if xi.shape != (len(self), 6):
             raise ValueError(f"Cartesian correction must be ({len(self)}, 6), got {xi.shape}")
         T = self.tcp_path()
-        T_new = np.array([se3.exp_se3(x) @ Ti for x, Ti in zip(xi, T, strict=True)])
+        T_new = se3.exp_se3_many(xi) @ T
         targets = self.cell.flange_targets(T_new)
         q = np.empty_like(self.q)
         bad = []

@@ -126,10 +126,7 @@ class SpindleTilt(Effect):
 def _pose_deviations(ctx: ExecutionContext, T_base_flange: np.ndarray) -> np.ndarray:
     """Left twists (N, 6) in the part frame from the nominal tool poses to those that the
     flange poses T_base_flange (N, 4, 4) give in the cell."""
-    T_true = ctx.cell.tool_in_part(T_base_flange)
-    return np.array(
-        [se3.log_se3(Ta @ se3.invert(Tn)) for Ta, Tn in zip(T_true, ctx.T_part_tool, strict=True)]
-    )
+    return se3.relative_twists(ctx.cell.tool_in_part(T_base_flange), ctx.T_part_tool)
 
 
 class JointZeroOffsets(Effect):
