@@ -164,13 +164,27 @@ def _sub_context(ctx: ExecutionContext, J: np.ndarray) -> ExecutionContext:
 
 
 def generating_samples(
-    part, T: np.ndarray, radius: np.ndarray, x: np.ndarray, n: np.ndarray, window: int = 0
+    part,
+    T: np.ndarray,
+    radius: np.ndarray,
+    x: np.ndarray,
+    n: np.ndarray,
+    window: int = 0,
+    hint: np.ndarray | None = None,
 ) -> np.ndarray:
     """Index (k,) of the program sample whose cutter (poses T (N, 4, 4), radii (N,)) enters
     the dexel of each surface point x (k, 3) with outward normal n (k, 3) deepest: the
     sample that generates the machined surface there. Searched over ``window`` samples
     (default: a cutter radius of path) either side of the sample whose axis passes
-    nearest."""
+    nearest. ``hint`` (k,): the answer for nearly the same poses (a refit of the model
+    moves them by micrometres): then only 8 samples either side of it are searched, and
+    the points whose best lies on that window's edge are searched in full."""
+    if hint is not None and len(hint) == len(x):
+        j = _deepest_entry(part, T, radius, x, n, np.clip(hint, 0, len(T) - 1), 8)
+        edge = np.abs(j - hint) >= 8
+        if edge.any():
+            j[edge] = generating_samples(part, T, radius, x[edge], n[edge], window)
+        return j
     tips, axes = T[:, :3, 3], -T[:, :3, 2]
     L = part.tool.flute_length
     s = np.linspace(0.0, L, 9)
@@ -179,6 +193,13 @@ def generating_samples(
     j0 = nearest // s.size
     spacing = float(np.median(np.linalg.norm(np.diff(tips, axis=0), axis=1)))
     w = window or int(min(400, np.ceil(part.tool.radius / max(spacing, 1e-9))))
+    return _deepest_entry(part, T, radius, x, n, j0, w)
+
+
+def _deepest_entry(part, T, radius, x, n, j0, w) -> np.ndarray:
+    """generating_samples searched over w samples either side of j0 (k,)."""
+    tips, axes = T[:, :3, 3], -T[:, :3, 2]
+    L = part.tool.flute_length
     offs = np.arange(-w, w + 1)
     out = np.empty(len(x), np.int64)
     chunk = max(1, 4_000_000 // offs.size)
@@ -259,11 +280,13 @@ class ContactMap:
         return self.map(effect.stage, np.asarray(d, float).reshape(-1, 1))[:, 0]
 
 
-def contact_map(part, prediction: Prediction, x: np.ndarray, n: np.ndarray, effects) -> ContactMap:
+def contact_map(
+    part, prediction: Prediction, x: np.ndarray, n: np.ndarray, effects, hint=None
+) -> ContactMap:
     """The :class:`ContactMap` of the model's execution at surface points x (k, 3), outward
-    normals n (k, 3), part frame, mm."""
+    normals n (k, 3), part frame, mm (``hint``: see :func:`generating_samples`)."""
     run = prediction.execution
-    j = generating_samples(part, run.T_part_tool, run.radius, x, n)
+    j = generating_samples(part, run.T_part_tool, run.radius, x, n, hint=hint)
     samples, index = np.unique(j, return_inverse=True)
     ctx = _sub_context(run.context, samples)
     rows = np.hstack([n, np.cross(x, n)])
@@ -593,17 +616,25 @@ def _point_noise(part, cell, model, program, dexels, cache, m, x_s, n_s):
     pred = cache.get(key)
     if pred is None:
         pred = cache[key] = predict(part, program, build_effects(model, part, cell), dexels)
-    return wander_noise(part, m, pred.execution, model.path_noise, x_s, n_s)
+    hint = cache.get(_hint_key(x_s))
+    return wander_noise(part, m, pred.execution, model.path_noise, x_s, n_s, hint)
 
 
-def wander_noise(part, m, run, path_noise, x_s, n_s):
+def _hint_key(x: np.ndarray) -> tuple:
+    """Cache key of the generating samples of the points x (k, 3)."""
+    import hashlib
+
+    return ("generating samples", hashlib.blake2b(np.ascontiguousarray(x).tobytes()).hexdigest())
+
+
+def wander_noise(part, m, run, path_noise, x_s, n_s, hint=None):
     """(white sigma mm, path factor P) of measured points x_s, n_s (k, 3) that the
     execution ``run`` cut, under a path repeatability ``path_noise`` (sigma mm, corr_time
     s): P at the times its cutter generates the points, and the white sigma the
     decomposition's less the wander's share, but not below the tracker's own noise on the
-    datum faces (pooled plane-fit sigma)."""
+    datum faces (pooled plane-fit sigma). ``hint``: see :func:`generating_samples`."""
     sigma = float(m.decomposition.sigma)
-    j = generating_samples(part, run.T_part_tool, run.radius, x_s, n_s)
+    j = generating_samples(part, run.T_part_tool, run.radius, x_s, n_s, hint=hint)
     P = path_factor(run.context.t[j], n_s, *path_noise)
     planes = m.alignment.coarse.planes if m.alignment.coarse is not None else ()
     dof = sum(p.centres.count - 3 for p in planes)
@@ -1070,7 +1101,9 @@ def diagnose(
             halvings += 1
             current = model.with_values({k: 0.5 * (best[1][k] + v) for k, v in vals.items()})
             continue
-        cmap = contact_map(part, pred, x_s, n_s, effects)
+        hkey = _hint_key(x_s)
+        cmap = contact_map(part, pred, x_s, n_s, effects, hint=cache.get(hkey))
+        cache[hkey] = cmap.samples[cmap.index]
         Xf = _free_columns(cmap, effects, free)
         lo_f, hi_f = _free_bounds(effects, free)
         base = _solve(r_full, Xf, lo_f, hi_f, noise)

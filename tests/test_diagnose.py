@@ -156,6 +156,11 @@ def test_generating_samples_match_brute_force():
         part.tool.flute_length,
     )
     np.testing.assert_array_equal(j, np.argmin(ent, axis=1))
+    # With a hint (the answer for slightly other poses, here one that is off by up to 20
+    # samples, beyond the 8-sample window), the search comes to the same samples.
+    off = np.random.default_rng(2).integers(-20, 21, j.size)
+    hinted = generating_samples(part, T, run_.radius, x, n, hint=j + off)
+    np.testing.assert_array_equal(hinted, j)
 
 
 @pytest.mark.parametrize(
