@@ -52,27 +52,14 @@ def hat(w: np.ndarray) -> np.ndarray:
     return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=float)
 
 
-def _left_jacobian(w: np.ndarray) -> np.ndarray:
-    th = np.linalg.norm(w)
-    W = hat(w)
-    if th < 1e-8:
-        return np.eye(3) + 0.5 * W + W @ W / 6.0
-    return np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * W @ W
-
-
 def exp_se3(xi: np.ndarray) -> np.ndarray:
     """4x4 transform of the twist xi = (v, w) : (6,) (mm, rad)."""
-    xi = np.asarray(xi, dtype=float)
-    v, w = xi[:3], xi[3:]
-    R = Rotation.from_rotvec(w).as_matrix()
-    return from_rotation_translation(R, _left_jacobian(w) @ v)
+    return exp_se3_many(np.asarray(xi, dtype=float)[None])[0]
 
 
 def log_se3(T: np.ndarray) -> np.ndarray:
     """Twist (6,) with exp_se3(log_se3(T)) == T, rotation angle in [0, pi]."""
-    w = Rotation.from_matrix(T[:3, :3]).as_rotvec()
-    v = np.linalg.solve(_left_jacobian(w), T[:3, 3])
-    return np.concatenate([v, w])
+    return log_se3_many(np.asarray(T, dtype=float)[None])[0]
 
 
 def _left_jacobians(w: np.ndarray) -> np.ndarray:
@@ -89,7 +76,7 @@ def _left_jacobians(w: np.ndarray) -> np.ndarray:
 
 
 def exp_se3_many(xi: np.ndarray) -> np.ndarray:
-    """Transforms (N, 4, 4) of twists xi (N, 6): :func:`exp_se3` row by row, vectorised."""
+    """Transforms (N, 4, 4) of twists xi (N, 6) = (v mm, w rad): exp of each row."""
     xi = np.asarray(xi, dtype=float).reshape(-1, 6)
     w = xi[:, 3:]
     T = np.zeros((len(xi), 4, 4))
@@ -100,7 +87,7 @@ def exp_se3_many(xi: np.ndarray) -> np.ndarray:
 
 
 def log_se3_many(T: np.ndarray) -> np.ndarray:
-    """Twists (N, 6) of transforms T (N, 4, 4): :func:`log_se3` row by row, vectorised
+    """Twists (N, 6) of transforms T (N, 4, 4), rotation angles in [0, pi]: log of each row
     (the kinematic effects take one per program sample, thousands per evaluation)."""
     T = np.asarray(T, dtype=float)
     w = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()

@@ -317,10 +317,18 @@ def closed_loop(
     nominal = plan_tool_path(part, check_grid=(40, 8))
     ik0 = solve_path(cell, nominal.cl.tip, nominal.cl.axis)
 
+    # A path's program and a program's model prediction are each made once: the path that
+    # was cut is asked about again by the next compensation (the objects are kept with
+    # their ids, so an id is not reused while its entry lives).
+    programs: dict = {}
+    predictions: dict = {}
+
     def program_of(path):
-        phi, q0 = same_configuration(nominal.cl, ik0, path.cl)
-        ik = solve_path(cell, path.cl.tip, path.cl.axis, phi=phi, q0=q0)
-        return build_program(cell, path.cl, ik)
+        if id(path) not in programs:
+            phi, q0 = same_configuration(nominal.cl, ik0, path.cl)
+            ik = solve_path(cell, path.cl.tip, path.cl.axis, phi=phi, q0=q0)
+            programs[id(path)] = (path, build_program(cell, path.cl, ik))
+        return programs[id(path)][1]
 
     response = None
     if model is not None:
@@ -329,21 +337,24 @@ def closed_loop(
 
         effects = build_effects(model, part, cell)
 
-        def response_of_program(prog):
-            cut = predict(part, prog, effects).cut
-            return lambda u, v: cut.error_at(np.column_stack([u, v]))
+        def prediction(prog):
+            if id(prog) not in predictions:
+                predictions[id(prog)] = (prog, predict(part, prog, effects))
+            return predictions[id(prog)][1]
 
         def response(path):
-            return response_of_program(program_of(path))
+            cut = prediction(program_of(path)).cut
+            return lambda u, v: cut.error_at(np.column_stack([u, v]))
 
     wander = None
     program = build_program(cell, nominal.cl, ik0)
+    programs[id(nominal)] = (nominal, program)
     if program_fn is not None:
         say("corrected program")
         program = program_fn(program)
     if model is not None and model.path_noise is not None:
         # The wander runs on the cut's clock: the first program's times serve every cut.
-        wander = (predict(part, program, effects).execution, model.path_noise)
+        wander = (prediction(program).execution, model.path_noise)
     rms_machining = rms_frame = np.nan
     if floor_runs >= 2:
         say("non-repeatable floor")

@@ -25,15 +25,15 @@ def test_log_inverts_exp(xi):
     np.testing.assert_allclose(se3.log_se3(T), pin.log6(pin.SE3(T)).vector, atol=1e-8)
 
 
-def test_batched_exp_log_and_relative_twists_equal_the_row_by_row_ones(rng):
+def test_batched_exp_log_and_relative_twists_match_pinocchio_row_by_row(rng):
     xi = rng.uniform(-3, 3, (200, 6))
     xi[:5, 3:] *= 1e-10  # below the small-angle switch
     xi[5:10, 3:] *= 3.1 / np.linalg.norm(xi[5:10, 3:], axis=1, keepdims=True)  # near pi
-    T = np.array([se3.exp_se3(x) for x in xi])
+    # The scalar forms are these with one row: the reference is Pinocchio's, row by row.
+    T = np.array([pin.exp6(pin.Motion(x)).homogeneous for x in xi])
     np.testing.assert_allclose(se3.exp_se3_many(xi), T, atol=1e-12)
-    np.testing.assert_allclose(
-        se3.log_se3_many(T), np.array([se3.log_se3(t) for t in T]), rtol=1e-9, atol=1e-12
-    )
+    want = np.array([pin.log6(pin.SE3(t)).vector for t in T])
+    np.testing.assert_allclose(se3.log_se3_many(T), want, rtol=1e-9, atol=1e-9)
     Tb = T[::-1]
     pairs = zip(T, Tb, strict=True)
     want = np.array([pin.log6(pin.SE3(a @ se3.invert(b))).vector for a, b in pairs])
