@@ -241,6 +241,7 @@ def signed_distance(
     spacing: float | None = None,
     chunk: int = 32768,
     progress: Callable[[int, int], None] | None = None,
+    start: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> FootPoints:
     """Foot points and signed distances of ``points`` : (n, 3) mm to ``surface``.
 
@@ -248,7 +249,9 @@ def signed_distance(
     edge counts as held by it when the residual still has this much (mm) outward along the
     surface; spacing : start-sampling step in mm (default: a fiftieth of the surface size,
     at most 2 mm); chunk : points per vectorised batch (bounds memory); progress :
-    called as ``progress(done, total)`` after each batch.
+    called as ``progress(done, total)`` after each batch; start : (u, v) (n,) each point's
+    foot point a moment ago (a fit that moved the points by micrometres): Newton starts
+    there alone, and a point it does not converge for gets the sampled starts.
     """
     P = np.asarray(points, dtype=float)
     if P.ndim != 2 or P.shape[1] != 3:
@@ -274,13 +277,28 @@ def signed_distance(
         tree = cKDTree(samples.reshape(-1, 3))
     parts = []
     n = P.shape[0]
+
+    def starts(X):
+        if ruled:
+            return _ruled_starts(surface, X, us, max_starts=4)
+        return _kdtree_starts(grid, tree, cell, X, max_starts=4)
+
     for lo in range(0, n, chunk):
         X = P[lo : lo + chunk]
-        if ruled:
-            U0, V0 = _ruled_starts(surface, X, us, max_starts=4)
+        if start is None:
+            parts.append(_solve_chunk(surface, X, *starts(X), gtol, max_iter, boundary_tol))
         else:
-            U0, V0 = _kdtree_starts(grid, tree, cell, X, max_starts=4)
-        parts.append(_solve_chunk(surface, X, U0, V0, gtol, max_iter, boundary_tol))
+            U0 = np.asarray(start[0], float)[lo : lo + chunk, None]
+            V0 = np.asarray(start[1], float)[lo : lo + chunk, None]
+            fp = _solve_chunk(surface, X, U0, V0, gtol, max_iter, boundary_tol)
+            redo = np.flatnonzero(~fp.converged)
+            if redo.size:
+                again = _solve_chunk(
+                    surface, X[redo], *starts(X[redo]), gtol, max_iter, boundary_tol
+                )
+                for f in FootPoints.__dataclass_fields__:
+                    getattr(fp, f)[redo] = getattr(again, f)
+            parts.append(fp)
         if progress is not None:
             progress(min(lo + chunk, n), n)
     if not parts:

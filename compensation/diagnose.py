@@ -323,9 +323,18 @@ def _low_rank(C: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     dropped)."""
     if C.size == 0:
         return np.zeros((C.shape[0], 0)), np.zeros(0)
-    U, s, _ = np.linalg.svd(C, full_matrices=False)
-    keep = s > 1e-6 * max(sigma, 1e-300)
-    return U[:, keep], s[keep]
+    n, r = C.shape
+    if n < 4 * r:
+        U, s, _ = np.linalg.svd(C, full_matrices=False)
+        keep = s > 1e-6 * max(sigma, 1e-300)
+        return U[:, keep], s[keep]
+    # Tall: from the Gram matrix (r x r), four times cheaper than the SVD at 1e5 points.
+    # Its squared condition costs accuracy only in directions below the cut anyway.
+    lam, V = np.linalg.eigh(C.T @ C)
+    s = np.sqrt(np.clip(lam, 0.0, None))
+    keep = s > max(1e-6 * max(sigma, 1e-300), 1e-6 * s.max(initial=0.0))
+    U = (C @ V[:, keep]) / s[keep]
+    return U[:, ::-1], s[keep][::-1]
 
 
 def path_factor(t: np.ndarray, n: np.ndarray, sigma: float, tau: float) -> np.ndarray:
@@ -887,11 +896,12 @@ class Diagnosis:
         }
 
 
-def _regions(part, uv, xyz, resid, noise, orient, zc) -> tuple[tuple[dict, ...], tuple]:
+def _regions(part, uv, resid, noise, orient, zc) -> tuple[tuple[dict, ...], tuple]:
     """Connected regions of the residual's systematic field beyond zc standard errors."""
     from scipy import ndimage
 
-    dec = decompose(uv[:, 0], uv[:, 1], resid, coords=xyz, domain=part.surface.domain)
+    x_s = part.surface.evaluate(uv[:, 0], uv[:, 1])  # weights over the foot points
+    dec = decompose(uv[:, 0], uv[:, 1], resid, coords=x_s, domain=part.surface.domain)
     f = dec.field
     (u_lo, u_hi), (v_lo, v_hi) = (
         (uv[:, 0].min(), uv[:, 0].max()),
@@ -1129,7 +1139,7 @@ def diagnose(
     lap("predict")
     predicted = y - base.residual
     resid = base.residual
-    weights = inverse_distance_weights(xyz)
+    weights = inverse_distance_weights(x_s)  # over the foot points (Measurement.feet)
     z0 = _moran(resid, weights, Xf, frame_rows, noise)
     off0 = noise.frame_z(resid)
     systematic = bool(z0 >= Z_CRIT or off0 >= Z_CRIT)
@@ -1148,7 +1158,7 @@ def diagnose(
     regions, grid = (), None
     if systematic:
         say("where it fails")
-        regions, grid = _regions(part, uv, xyz, resid, noise, orient, Z_CRIT)
+        regions, grid = _regions(part, uv, resid, noise, orient, Z_CRIT)
     lap("regions")
 
     # Candidates: every repeatable effect the model does not have.

@@ -491,9 +491,16 @@ def robust_sigma(residuals: np.ndarray) -> float:
     return float(_MAD_TO_SIGMA * np.median(np.abs(r - np.median(r))))
 
 
-def _evaluate(surface, X, T, radius) -> tuple[FootPoints, np.ndarray]:
-    """Foot points of the centres X (n, 3, tracker) mapped by T, and d - r (NaN invalid)."""
-    fp = signed_distance(surface, se3.apply(T, X))
+def _evaluate(surface, X, T, radius, near=None) -> tuple[FootPoints, np.ndarray]:
+    """Foot points of the centres X (n, 3, tracker) mapped by T, and d - r (NaN invalid).
+    ``near`` (T0, fp0): the foot points at a transform T0 close by; where T moves no point
+    by more than 0.1 mm from it, Newton starts from them (the sampled starts took a third
+    of a 1e5-point alignment)."""
+    P = se3.apply(T, X)
+    start = None
+    if near is not None and np.abs(P - se3.apply(near[0], X)).max() < 0.1:
+        start = (near[1].u, near[1].v)
+    fp = signed_distance(surface, P, start=start)
     return fp, np.where(fp.valid, fp.signed - radius, np.nan)
 
 
@@ -588,7 +595,7 @@ def _lm(surface, X, T, radius, E, use, delta, max_iter, xtol, start=None) -> _So
             if step_size < xtol:
                 return _Solve(T, fp, res, it, True, step_size, history, "")
             T_new = se3.exp_se3(xi) @ T
-            fp_new, res_new = _evaluate(surface, X, T_new, radius)
+            fp_new, res_new = _evaluate(surface, X, T_new, radius, near=(T, fp))
             r_new = fp_new.side_distance[use] - radius
             new = _rho(r_new, delta)
             if new <= old * (1 + 1e-12):

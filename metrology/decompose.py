@@ -203,7 +203,9 @@ class Decomposition:
     the field, mm; sigma : sqrt(sum random^2 / (N - rank)), mm; history : every fit, first
     (m = n = 0) to last; test : "residual" or "randomisation", the one that decided;
     z_crit, alternative : its threshold and side; growth : the refinement rule; status :
-    "converged", "negative_autocorrelation", "max_patches" or "data_limit"; message : why.
+    "converged", "negative_autocorrelation", "max_patches" or "data_limit"; message : why;
+    leverage : (N,) the final fit's hat diagonal (near 1 where a point alone sets the field,
+    e.g. one point in an end span).
     """
 
     field: ErrorField
@@ -219,6 +221,7 @@ class Decomposition:
     growth: str
     status: str
     message: str
+    leverage: np.ndarray | None = None
 
     @property
     def patches(self) -> int:
@@ -300,7 +303,7 @@ def _fit(u, v, e, knots_u, knots_v, weights, test, z_crit, alternative):
         plain,
         _rejects(decide.z, z_crit, alternative),
     )
-    return step, field, r
+    return step, field, r, f
 
 
 def _grow(m, n, refinements, growth, can_u, can_v) -> tuple[int, int] | None:
@@ -393,8 +396,9 @@ def decompose(
 
     u, v : (N,) foot-point parameters on the design surface, inside ``domain`` (the
     surface's, ((0, 1), (0, 1)) for robomill parts); e : (N,) signed errors, mm.
-    coords : (N, d) point coordinates for Moran's weights (mm, one frame: the aligned
-    measured or foot points, as in the paper); default (u, v). weights : prebuilt
+    coords : (N, d) point coordinates for Moran's weights (mm, one frame: the foot points
+    on the design surface; measured points carry their errors along the normal, which
+    biases the test up on dense scans); default (u, v). weights : prebuilt
     :class:`~metrology.moran.SpatialWeights` over the same N points (overrides coords; reuse
     it across calls on one point set). test : the test that decides ("residual", corrected
     for the fitted coefficients, default; "randomisation", plain); z_crit, alternative :
@@ -434,7 +438,7 @@ def decompose(
     frozen: dict[str, str | None] = {"u": None, "v": None}
     history: list[DecompositionStep] = []
     while True:
-        step, field, r = _fit(u, v, e, *knots(m, n), weights, test, z_crit, alternative)
+        step, field, r, factor = _fit(u, v, e, *knots(m, n), weights, test, z_crit, alternative)
         history.append(step)
         z = (step.corrected if test == "residual" else step.plain).z
         if not step.rejected:
@@ -451,9 +455,10 @@ def decompose(
         m, n = nxt
 
     bias = float(np.mean(r))
-    random, systematic = np.empty(N), np.empty(N)
+    random, systematic, leverage = np.empty(N), np.empty(N), np.empty(N)
     random[order] = r - bias
     systematic[order] = e - (r - bias)
+    leverage[order] = factor.leverages()
     return Decomposition(
         field=field.shifted(bias),
         systematic=systematic,
@@ -468,4 +473,5 @@ def decompose(
         growth=growth,
         status=status,
         message=_message(status, step, z, z_crit, why),
+        leverage=leverage,
     )

@@ -233,6 +233,16 @@ class DesignFactor:
         """M y = y - X c, the least-squares residuals of y : (n,)."""
         return y - self.design @ self.coefficients(y)
 
+    def leverages(self, chunk: int = 8192) -> np.ndarray:
+        """(n,) the hat matrix's diagonal h_i = |row i of Q|^2 in [0, 1]: how much point i
+        determines its own fitted value (row blocks of X T, never all of Q at once)."""
+        X, T = self.design, self.transform
+        h = np.empty(X.shape[0])
+        for lo in range(0, X.shape[0], chunk):
+            Q = X[lo : lo + chunk] @ T
+            h[lo : lo + chunk] = np.einsum("ij,ij->i", Q, Q)
+        return np.clip(h, 0.0, 1.0)
+
 
 @dataclass(frozen=True)
 class ResidualMoments:
@@ -418,7 +428,11 @@ def design_factor(design: np.ndarray | sp.sparray, rcond: float = RCOND) -> Desi
         raise ValueError(f"the design matrix must be (n, p) with p >= 1, got {X.shape}")
     if not np.all(np.isfinite(X.data)):
         raise ValueError("the design matrix contains NaN or infinity")
-    (G,) = _block_products(X.shape, lambda lo, hi: [X[lo:hi]], [(0, 0)])
+    if _is_dense(X):
+        Xd = X.toarray()
+        G = Xd.T @ Xd
+    else:
+        (G,) = _block_products(X.shape, lambda lo, hi: [X[lo:hi]], [(0, 0)])
     lam, V = np.linalg.eigh(G)
     if not lam[-1] > 0:
         raise ValueError("the design matrix is zero")
@@ -433,6 +447,12 @@ def _dense_block(M: sp.csr_array, pos: np.ndarray, width: int) -> np.ndarray:
     rows = np.repeat(np.arange(M.shape[0]), np.diff(M.indptr))
     out[rows, pos[M.indices]] = M.data
     return out
+
+
+def _is_dense(X: sp.csr_array) -> bool:
+    """Whether X (n, p) has few columns, mostly filled: dense products beat the blocks."""
+    n, p = X.shape
+    return p <= DENSE_COLUMNS and X.nnz >= 0.5 * n * p
 
 
 def _block_products(shape, blocks, pairs) -> list[np.ndarray]:
@@ -481,7 +501,15 @@ def residual_moments(
         raise ValueError(f"{n} points leave no residual degrees of freedom after {r} regressors")
     T, Ws = f.transform, weights.local_symmetric
     X = f.design if weights.in_order else _int32(f.design[weights.order])
-    XtWX, ZtZ = _block_products(X.shape, lambda lo, hi: [X[lo:hi], Ws[lo:hi] @ X], [(0, 1), (1, 1)])
+    if _is_dense(X):
+        # A few dense columns (a whitened design of regressors): two BLAS products.
+        Xd = X.toarray()
+        WX = Ws @ Xd
+        XtWX, ZtZ = Xd.T @ WX, WX.T @ WX
+    else:
+        XtWX, ZtZ = _block_products(
+            X.shape, lambda lo, hi: [X[lo:hi], Ws[lo:hi] @ X], [(0, 1), (1, 1)]
+        )
     A = T.T @ XtWX @ T  # Q^T W_s Q, (r, r)
     C = T.T @ ZtZ @ T  # Q^T W_s^2 Q
     tr_mw = -float(np.trace(A))

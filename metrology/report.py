@@ -47,7 +47,11 @@ class Measurement:
     parameters; error : (n,) d(c, S) - r, mm (NaN where the foot point is held by an edge);
     valid : (n,) the points decomposed (finite errors, not rejected); rejected : labels
     whose random residual exceeded the rejection threshold (gross outliers);
-    decomposition : over the valid points.
+    decomposition : over the valid points; feet : (n, 3) the foot points on the design
+    surface, part frame, mm: the coordinates of Moran's weights. (Not the ball centres: a
+    centre's offset along the normal is its error, so weights over centres draw points with
+    like errors together and bias the test up; at 2e4 points on xiong2020-blade white
+    probing noise alone gave Moran Z 3.5 to 6.6 over ten draws, 0 +- 1 over foot points.)
     """
 
     points: PointSet
@@ -62,6 +66,7 @@ class Measurement:
     valid: np.ndarray
     rejected: tuple[str, ...]
     decomposition: Decomposition
+    feet: np.ndarray | None = None
 
     def summary(self) -> dict:
         """JSON-ready figures of the errors, the split and the alignment."""
@@ -102,13 +107,13 @@ def measure(
 ) -> Measurement:
     """Align ``points`` to ``part``, take the surface errors in ``frame`` ("datums" or
     "fine", see the module docstring) and decompose them (corrected Moran test, weights
-    over the ball centres in the part frame). Points whose random residual exceeds
-    ``reject`` robust sigmas (MAD) are gross outliers: they are dropped and the split
-    redone until none is left (None keeps every point); the fine alignment rejects at the
-    same threshold unless told otherwise. ``max_patches`` caps the
-    systematic field. ``fine`` passes options to the fine alignment (lock, loss, reject,
-    ...). Raises ValueError when too few surface
-    points remain."""
+    over the foot points in the part frame, see ``Measurement.feet``). Points whose random
+    residual exceeds ``reject`` robust sigmas (MAD) are gross outliers (a point the field
+    cannot check is judged against its neighbours instead, :func:`_unchecked_outliers`):
+    they are dropped and the split redone until none is left (None keeps every point); the
+    fine alignment rejects at the same threshold unless told otherwise. ``max_patches``
+    caps the systematic field. ``fine`` passes options to the fine alignment (lock, loss,
+    reject, ...). Raises ValueError when too few surface points remain."""
     if frame not in ALIGNMENTS:
         raise ValueError(f"frame must be one of {ALIGNMENTS}, got {frame!r}")
     fine.setdefault("reject", reject)  # the best fit drops the same gross outliers
@@ -123,13 +128,14 @@ def measure(
     valid = np.isfinite(error)
     while True:
         dec = decompose(
-            fp.u[valid], fp.v[valid], error[valid], coords=centres[valid], max_patches=max_patches
+            fp.u[valid], fp.v[valid], error[valid], coords=fp.foot[valid], max_patches=max_patches
         )
         if reject is None:
             break
         r = dec.random
         sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
         bad = np.abs(r) > reject * max(sigma, 1e-12)
+        bad |= _unchecked_outliers(fp.foot[valid], error[valid], dec.leverage, reject * sigma)
         if not bad.any():
             break
         valid[np.flatnonzero(valid)[bad]] = False
@@ -138,8 +144,33 @@ def measure(
         lab for lab, ok, e in zip(labels, valid, error, strict=True) if not ok and np.isfinite(e)
     )
     return Measurement(
-        points, res, frame, T, labels, centres, fp.u, fp.v, error, valid, rejected, dec
+        points, res, frame, T, labels, centres, fp.u, fp.v, error, valid, rejected, dec, fp.foot
     )
+
+
+# A point whose hat diagonal exceeds this sets the field where it lies nearly alone.
+UNCHECKED_LEVERAGE = 0.9
+_NEIGHBOURS = 8
+
+
+def _unchecked_outliers(xyz, e, leverage, limit: float) -> np.ndarray:
+    """(n,) bool: points the field cannot check (hat diagonal above ``UNCHECKED_LEVERAGE``)
+    whose error differs from the median of their 8 nearest neighbours' (``xyz`` mm, the
+    foot points) by more than ``limit`` mm times 1.1 (the spread of a difference to a
+    median of 8). A gross outlier whose foot point falls outside the plan's rows (a knock
+    that moved the ball sideways) sits alone in an end span of the field's knots: the field
+    passes through it and its own residual is ~0 (at 2e4 points, 15 of about 100 knocks of
+    up to 3 mm stayed in)."""
+    out = np.zeros(e.size, bool)
+    lone = np.flatnonzero(leverage > UNCHECKED_LEVERAGE)
+    if lone.size == 0 or e.size <= _NEIGHBOURS:
+        return out
+    from scipy.spatial import cKDTree
+
+    _, j = cKDTree(xyz).query(xyz[lone], _NEIGHBOURS + 1)
+    med = np.median(e[j[:, 1:]], axis=1)
+    out[lone] = np.abs(e[lone] - med) > 1.1 * limit
+    return out
 
 
 def _alignment_summary(m: Measurement) -> dict:

@@ -224,6 +224,19 @@ def test_path_factor_matches_the_exponential_kernel():
     assert path_factor(t, n, 0.0, 0.5).shape == (300, 0)
 
 
+@pytest.mark.parametrize("rows", [20, 3000])  # the SVD, and the Gram matrix of a tall C
+def test_low_rank_factor_reproduces_the_covariance(rows):
+    from compensation.diagnose import _low_rank
+
+    rng = np.random.default_rng(6)
+    C = rng.standard_normal((rows, 12)) * 0.004
+    C[:, 11] = C[:, 0] + C[:, 1]  # rank 11
+    U, s = _low_rank(C, 0.01)
+    assert s.size == 11 and np.all(np.diff(s) <= 0)
+    np.testing.assert_allclose(U.T @ U, np.eye(11), atol=1e-9)
+    np.testing.assert_allclose((U * s**2) @ U.T, C @ C.T, atol=1e-12)
+
+
 def test_correct_model_finds_no_systematic_residual_and_proposes_nothing():
     model = setup()[3]
     _, d = run("xiong2020-blade", model, seed=8)

@@ -38,6 +38,24 @@ def test_distance_matches_brute_force_within_1e6_mm(sample_part, rng, form):
     assert np.isnan(fp.signed[fp.on_boundary]).all()
 
 
+@pytest.mark.parametrize("form", ["ruled", "bspline"])
+def test_warm_started_foot_points_equal_the_sampled_ones(sample_part, rng, form):
+    """Newton from each point's earlier foot point (the points moved by 20 um since) gives
+    the foot points of the full sampled search; a start far off falls back to it."""
+    surface = sample_part.surface if form == "ruled" else sample_part.surface.to_bspline_surface()
+    X = points_around(sample_part.surface, rng, 240)
+    before = signed_distance(surface, X)
+    moved = X + rng.normal(0, 0.02, X.shape)
+    ref = signed_distance(surface, moved)
+    u0, v0 = before.u.copy(), before.v.copy()
+    u0[:5] = surface.domain[0][0]  # a few starts at the domain's corner
+    warm = signed_distance(surface, moved, start=(u0, v0))
+    np.testing.assert_allclose(warm.distance, ref.distance, atol=1e-9)
+    np.testing.assert_allclose(warm.u, ref.u, atol=1e-7)
+    np.testing.assert_allclose(warm.v, ref.v, atol=1e-7)
+    np.testing.assert_array_equal(warm.on_boundary, ref.on_boundary)
+
+
 def test_cylinder_distance_is_radial_offset_with_outward_sign(rng):
     part = load_part(ROOT / "samples" / "cylinder-section" / "part.toml")
     n = 2000

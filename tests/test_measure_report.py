@@ -115,3 +115,50 @@ def test_measure_report_cli_refuses_bad_options(simulated, tmp_path, args, needl
         ],
     )
     assert res.exit_code == 2 and needle in res.output
+
+
+@pytest.fixture(scope="module")
+def dense_scan():
+    """xiong2020-blade scanned densely (444 x 45 surface points), one gross outlier in 200."""
+    import dataclasses
+
+    part = load_part(ROOT / "samples" / "xiong2020-blade" / "part.toml")
+    world = dataclasses.replace(load_world(WORLD, part), plan=(444, 45))
+    sim = simulate(part, load_cell(CELL), world, seed=3)
+    return part, sim, measure(part, sim.points)
+
+
+def test_dense_scan_rejects_every_gross_outlier(dense_scan):
+    """A knock that moves the ball sideways puts its foot point outside the plan's rows,
+    alone in an end span of a fine field: the field passes through it (its leverage is
+    ~1, its own residual ~0), so it is judged against its neighbours instead."""
+    _, sim, m = dense_scan
+    ok = m.valid
+    truth = sim.cut.error_at(np.column_stack([m.u, m.v]))
+    gross = np.abs(m.error - truth) > 0.1
+    assert gross.sum() > 50
+    assert not np.any(gross & ok)
+    # Most rejections are the gross outliers, not good points.
+    assert len(m.rejected) < 2.5 * gross.sum()
+    h = m.decomposition.leverage
+    assert h.shape == (ok.sum(),) and np.all((h >= 0) & (h <= 1))
+    assert h.sum() == pytest.approx(m.decomposition.final.rank, rel=1e-6)  # trace of the hat
+
+
+def test_moran_weights_over_foot_points_keep_white_noise_white(dense_scan):
+    """The measurement error alone (measured less machined error: white probing noise plus
+    the datum frame's rigid error, projected out) is not a spatial pattern over the foot
+    points. Over the ball centres, whose offsets along the normal are the errors, it
+    is: pairs with like errors lie closer, and on this dense scan Z comes out far too high."""
+    from metrology.moran import inverse_distance_weights, moran_residuals
+
+    part, sim, m = dense_scan
+    ok = m.valid
+    d = m.error[ok] - sim.cut.error_at(np.column_stack([m.u[ok], m.v[ok]]))
+    n = part.surface.normals(m.u[ok], m.v[ok])
+    X = np.column_stack([np.ones(ok.sum()), n, np.cross(m.centres[ok], n)])
+    z_feet = moran_residuals(d, inverse_distance_weights(m.feet[ok]), X).z
+    z_centres = moran_residuals(d, inverse_distance_weights(m.centres[ok]), X).z
+    np.testing.assert_allclose(m.feet, part.surface.evaluate(m.u, m.v), atol=1e-9)
+    assert abs(z_feet) < 3.0
+    assert z_centres > 3.0

@@ -124,7 +124,7 @@ def _scatter_design(rng, n=150, m=1):
 
 
 @pytest.mark.parametrize("neighbours", [None, 6])
-@pytest.mark.parametrize("design", ["bspline", "rank-deficient"])
+@pytest.mark.parametrize("design", ["bspline", "rank-deficient", "filled"])
 @pytest.mark.parametrize("blocks", ["one-dense", "dense", "sparse"])
 def test_residual_moments_match_dense_formulas(neighbours, design, blocks, monkeypatch):
     rng = np.random.default_rng(11)
@@ -132,6 +132,11 @@ def test_residual_moments_match_dense_formulas(neighbours, design, blocks, monke
     if design == "rank-deficient":  # a repeated column and one that is a sum of two others
         Xd = X.toarray()
         X = sp.csr_array(np.column_stack([Xd, Xd[:, 3], Xd[:, 0] + Xd[:, 5]]))
+    if design == "filled":  # few, full columns (a whitened design): the dense products
+        X = sp.csr_array(X.toarray() @ rng.standard_normal((X.shape[1], 25)))
+        assert moran_module._is_dense(X)
+    else:  # the row blocks (a B-spline design on 1e5 points)
+        monkeypatch.setattr(moran_module, "_is_dense", lambda X: False)
     if blocks != "one-dense":  # several row blocks, multiplied dense or sparse
         monkeypatch.setattr(moran_module, "CHUNK_ROWS", 37)
     if blocks == "sparse":
