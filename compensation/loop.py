@@ -26,6 +26,7 @@ absolute value of a normal error of that RMS.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -46,11 +47,15 @@ __all__ = [
     "GAIN_ERROR",
     "Iteration",
     "LoopResult",
+    "RigidPrior",
     "closed_loop",
     "frame_error_field",
     "frame_free_tests",
+    "gain_scale",
     "non_repeatable_floor",
+    "repeat_scale",
     "rigid_filter",
+    "rigid_part",
     "rigid_signature",
     "same_configuration",
     "write_loop",
@@ -123,11 +128,13 @@ class LoopResult:
 def _systematic_z(m: Measurement) -> float:
     """Corrected Moran Z of the measured errors about their mean (design: a constant)."""
     e = m.error[m.valid]
-    w = inverse_distance_weights(m.centres[m.valid])
+    w = inverse_distance_weights(m.feet[m.valid])
     return float(moran_residuals(e - e.mean(), w, np.ones((e.size, 1))).z)
 
 
-def frame_free_tests(part: Part, m: Measurement, wander=None) -> tuple[float, float]:
+def frame_free_tests(
+    part: Part, m: Measurement, wander=None, scale: float = 1.0
+) -> tuple[float, float]:
     """(Moran Z, rigid z) of the measured errors with the datum frame's error taken out of
     the test, as the diagnosis takes it (:mod:`compensation.diagnose`): the residual-
     corrected Moran Z with the constant and the six rigid-motion signatures of the frame
@@ -142,15 +149,18 @@ def frame_free_tests(part: Part, m: Measurement, wander=None) -> tuple[float, fl
     It is noise too, not error left to compensate: on a 15 mm blade cut in 7 s it moves
     the whole part almost rigidly (the machining noise was 7 um RMS on xiong2020-blade),
     so without it the rigid z reads the wander as a rigid error. It enters both tests'
-    covariance as in the diagnosis (:func:`compensation.diagnose.wander_noise`)."""
+    covariance as in the diagnosis (:func:`compensation.diagnose.wander_noise`).
+
+    ``scale`` multiplies the whole noise covariance: the repeat cuts' measured spread
+    against it (:func:`repeat_scale`)."""
     from compensation.diagnose import _moran, _noise
 
-    rows, sigma, P, cov = _noise_terms(part, m, wander)
+    rows, sigma, P, cov = _noise_terms(part, m, wander, scale)
     e = m.error[m.valid]
     noise = _noise(sigma, rows, cov, P)
     z = _moran(
         e - e.mean(),
-        inverse_distance_weights(m.centres[m.valid]),
+        inverse_distance_weights(m.feet[m.valid]),
         np.zeros((e.size, 0)),
         rows,
         noise,
@@ -158,20 +168,64 @@ def frame_free_tests(part: Part, m: Measurement, wander=None) -> tuple[float, fl
     return float(z), float(noise.frame_z(e - e.mean()))
 
 
-def _noise_terms(part: Part, m: Measurement, wander=None):
+def _rigid_rows(part: Part, m: Measurement) -> np.ndarray:
+    """(k, 6) the rigid-motion signatures [n, c x n] at the k valid ball centres c."""
+    ok = m.valid
+    n = part.surface.normals(m.u[ok], m.v[ok])
+    return np.column_stack([n, np.cross(m.centres[ok], n)])
+
+
+def _noise_terms(part: Part, m: Measurement, wander=None, scale: float = 1.0):
     """(rows (k, 6), white sigma mm, path factor P (k, r) or None, frame covariance (6, 6))
     of the k valid points of ``m``: the rigid-motion signatures [n, c x n] of the ball
-    centres c, and the noise of the measured errors (see :func:`frame_free_tests`)."""
+    centres c, and the noise of the measured errors (see :func:`frame_free_tests`), its
+    covariance times ``scale``."""
     from compensation.diagnose import datum_frame_covariance, wander_noise
 
     ok = m.valid
     n = part.surface.normals(m.u[ok], m.v[ok])
-    rows = np.column_stack([n, np.cross(m.centres[ok], n)])
+    rows = _rigid_rows(part, m)
     sigma, P = float(m.decomposition.sigma), None
     if wander is not None:
         x_s = part.surface.evaluate(m.u[ok], m.v[ok])
         sigma, P = wander_noise(part, m, wander[0], wander[1], x_s, n)
-    return rows, sigma, P, datum_frame_covariance(part, m.points, m.T_part_tracker)
+    cov = datum_frame_covariance(part, m.points, m.T_part_tracker)
+    k = math.sqrt(scale)
+    return rows, k * sigma, None if P is None else k * P, scale * cov
+
+
+def rigid_part(part: Part, m: Measurement, wander=None, scale: float = 1.0):
+    """(r (6,), R (6, 6)): the least-squares rigid-motion coordinates (v mm, w rad) of the
+    measured errors at the valid points and the covariance the noise gives them (the
+    frame's, the wander's and the white noise's, times ``scale``)."""
+    rows, sigma, P, cov = _noise_terms(part, m, wander, scale)
+    pinv = np.linalg.pinv(rows)
+    A = pinv * sigma
+    R = cov + A @ A.T
+    if P is not None:
+        B = pinv @ P
+        R = R + B @ B.T
+    return pinv @ m.error[m.valid], R
+
+
+def repeat_scale(part: Part, measurements, wander=None) -> tuple[float, int]:
+    """(scale >= 1, degrees of freedom): how much more the rigid-motion parts of parts cut
+    by one program spread than the noise covariance says, tr(R^-1 S) / 6 pooled over the
+    repeats (S their sample covariance, R the mean stated one). The frame's error and the
+    probing noise are measured (datum points, decomposition) and the path wander is what
+    the model states; what the cut itself adds (force scatter, thermal) only repeat cuts
+    show. On xiong2020-blade the machining noise was 7.2 um RMS, almost rigid over the
+    15 mm flank, against 5 um of stated wander: the loop took the rest for error left and
+    mirrored it into the next part. Never below 1: the stated terms are measured."""
+    parts = [rigid_part(part, m, wander) for m in measurements]
+    k = len(parts)
+    if k < 2:
+        return 1.0, 0
+    r = np.array([p[0] for p in parts])
+    R = np.mean([p[1] for p in parts], axis=0)
+    d = r - r.mean(axis=0)
+    q = float(np.sum(d * np.linalg.solve(R, d.T).T))
+    return max(1.0, q / (6 * (k - 1))), 6 * (k - 1)
 
 
 def rigid_signature(part: Part, theta: np.ndarray):
@@ -187,13 +241,51 @@ def rigid_signature(part: Part, theta: np.ndarray):
     return f
 
 
+@dataclass(frozen=True)
+class RigidPrior:
+    """Covariance (6, 6) of the rigid error a compensation left, in two parts: ``known``,
+    what earlier parts' noise and estimates leave (it follows from the noise covariance),
+    and ``gain``, the error of the cut following the applied correction by a share off by
+    ``GAIN_ERROR`` (a guess: its scale is estimated from the next measurement)."""
+
+    known: np.ndarray
+    gain: np.ndarray
+
+    @property
+    def total(self) -> np.ndarray:
+        return self.known + self.gain
+
+
+def gain_scale(r: np.ndarray, known: np.ndarray, gain: np.ndarray, R: np.ndarray) -> float:
+    """Maximum-likelihood scale b >= 0 (at most 100) of the gain-error covariance from the
+    measured rigid part r (6,) ~ N(0, known + b gain + R): the measurement shows how far the
+    cut really followed the last correction (covariance matching of the innovation)."""
+    from scipy.optimize import minimize_scalar
+
+    C = known + R
+    L = np.linalg.cholesky(0.5 * (C + C.T))
+    Li = np.linalg.inv(L)
+    lam, U = np.linalg.eigh(Li @ gain @ Li.T)
+    lam = np.clip(lam, 0.0, None)
+    z2 = (U.T @ (Li @ r)) ** 2
+
+    def nll(b):
+        d = 1.0 + b * lam
+        return float(np.sum(np.log(d) + z2 / d))
+
+    res = minimize_scalar(nll, bounds=(0.0, 100.0), method="bounded")
+    b = float(res.x)
+    return 0.0 if nll(0.0) <= nll(b) else b
+
+
 def rigid_filter(
     part: Part,
     m: Measurement,
     field,
-    prior: np.ndarray | None,
+    prior: RigidPrior | None,
     wander=None,
     gain_error: float = GAIN_ERROR,
+    scale: float = 1.0,
 ):
     """One Kalman step on the rigid-motion part of the systematic field, so that the loop
     does not mirror each part's noise into the next one.
@@ -204,41 +296,40 @@ def rigid_filter(
     part these are nearly rigid (on xiong2020-blade the machining noise is 7 um RMS and
     the frame's error 11 um, both moving the 15 mm flank almost rigidly), and a loop that
     mirrors r whole adds one part's noise to the next: the rigid z stayed near 5 after two
-    compensations. ``prior`` is the covariance (6, 6) of the rigid error left by the
-    compensations so far (None before the first: everything measured is mirrored). The
-    gain K = prior (prior + R)^-1 mirrors K r; the rest is taken out of the field. The
-    error left has covariance (I - K) prior (R after the first), plus ``gain_error``^2
-    times ((K r)(K r)^T + (K r)^T R^-1 (K r) / 6 R) for the share of the applied correction
-    the cut does not follow: along it, and as large again in every direction of the noise,
+    compensations. ``prior`` is the covariance of the rigid error left by the compensations
+    so far (None before the first: everything measured is mirrored). The gain
+    K = P (P + R)^-1 mirrors K r; the rest is taken out of the field. P is the prior's
+    known part plus its gain part scaled by :func:`gain_scale`: the 10 % gain error of a
+    0.4 mm first correction would allow 40 um, and taken at face value it mirrored 73 to
+    88 % of the next part's noise on the blade. The error left has the known covariance
+    (I - K) P (R after the first) and the gain part ``gain_error``^2 times
+    ((K r)(K r)^T + (K r)^T R^-1 (K r) / 6 R) for the share of the applied correction the
+    cut does not follow: along it, and as large again in every direction of the noise,
     since the cut's gain varies over the part (without the second term the plain mirror's
-    9 % gain error on the blade was taken for noise: its second cut came out at 13.6 um
-    mean |e|, against 8.9 without the filter and 9.7 with it).
-    Returns (field less (I - K) r, posterior covariance, trace share of K)."""
-    rows, sigma, P, cov = _noise_terms(part, m, wander)
+    9 % gain error on the blade was taken for noise).
+    ``scale``: the noise covariance's factor from repeat cuts (:func:`repeat_scale`).
+    Returns (field less (I - K) r, posterior :class:`RigidPrior`, trace share of K)."""
     ok = m.valid
-    pinv = np.linalg.pinv(rows)
-    r = pinv @ np.asarray(field(m.u[ok], m.v[ok]), float)
-    A = pinv * sigma
-    R = cov + A @ A.T
-    if P is not None:
-        B = pinv @ P
-        R = R + B @ B.T
+    R = rigid_part(part, m, wander, scale)[1]
+    r = np.linalg.pinv(_rigid_rows(part, m)) @ np.asarray(field(m.u[ok], m.v[ok]), float)
     if prior is None:
-        K, post = np.eye(6), R
+        K, known = np.eye(6), R
     else:
-        K = prior @ np.linalg.inv(prior + R)
-        post = (np.eye(6) - K) @ prior
+        Pk = prior.known + gain_scale(r, prior.known, prior.gain, R) * prior.gain
+        K = Pk @ np.linalg.inv(Pk + R)
+        known = (np.eye(6) - K) @ Pk
     applied = K @ r
     # The cut may follow the correction by a share off by gain_error, along the correction
     # and (the gain varies over the part) as much again spread like the noise.
     size = float(applied @ np.linalg.solve(R, applied)) / 6
-    post = post + gain_error**2 * (np.outer(applied, applied) + size * R)
+    gain = gain_error**2 * (np.outer(applied, applied) + size * R)
     held = rigid_signature(part, r - applied)
 
     def shrunk(u, v):
         return np.asarray(field(u, v), float) - held(u, v)
 
-    return shrunk, 0.5 * (post + post.T), float(np.trace(K) / 6)
+    post = RigidPrior(0.5 * (known + known.T), 0.5 * (gain + gain.T))
+    return shrunk, post, float(np.trace(K) / 6)
 
 
 def frame_error_field(part: Part, m: Measurement, truth: np.ndarray) -> np.ndarray:
@@ -267,16 +358,28 @@ def non_repeatable_floor(
       puts into six fitted coordinates (sigma^2 6 / k). A compensation mirrors it with the
       field, since it is smooth, but it changes with every measured part.
     """
-    errs, cut, frame = [], None, []
+    return _floor_of(part, _repeat_cuts(part, cell, world, program, runs, seed))
+
+
+def _repeat_cuts(part, cell, world, program, runs, seed):
+    """[(simulation, measurement)] of ``program`` cut under ``runs`` seeds."""
+    out = []
     for k in range(runs):
         sim = simulate(part, cell, world, program, seed=seed + k)
+        out.append((sim, measure(part, sim.points, max_patches=COMPENSATION_PATCHES)))
+    return out
+
+
+def _floor_of(part, cuts) -> tuple[float, float]:
+    errs, cut, frame = [], None, []
+    for sim, m in cuts:
         errs.append(sim.cut.error)
         cut = sim.probed if cut is None else cut & sim.probed
-        m = measure(part, sim.points, max_patches=COMPENSATION_PATCHES)
         truth = sim.cut.error_at(np.column_stack([m.u, m.v]))
         f = frame_error_field(part, m, truth)
         noise = m.decomposition.sigma**2 * 6 / f.size
         frame.append(max(float(np.mean(f**2)) - noise, 0.0))
+    runs = len(cuts)
     E = np.array(errs)[:, cut]
     d = (E - E.mean(axis=0)) * np.sqrt(runs / (runs - 1))
     return float(np.sqrt(np.mean(d**2))), float(np.sqrt(np.mean(frame)))
@@ -356,9 +459,13 @@ def closed_loop(
         # The wander runs on the cut's clock: the first program's times serve every cut.
         wander = (prediction(program).execution, model.path_noise)
     rms_machining = rms_frame = np.nan
+    scale, scale_dof = 1.0, 0
     if floor_runs >= 2:
         say("non-repeatable floor")
-        rms_machining, rms_frame = non_repeatable_floor(part, cell, world, program, floor_runs)
+        cuts = _repeat_cuts(part, cell, world, program, floor_runs, 10_000)
+        rms_machining, rms_frame = _floor_of(part, cuts)
+        # The floor's parts are repeat cuts: their measured spread sets the noise scale.
+        scale, scale_dof = repeat_scale(part, [m for _, m in cuts], wander)
     path, its, prior = nominal, [], None
     for k in range(iterations + 1):
         say(f"iteration {k}: cut and probe")
@@ -378,7 +485,7 @@ def closed_loop(
                 sim.cut.error_at(FEATURE_POINTS),
                 m,
                 (),
-                *frame_free_tests(part, m, wander),
+                *frame_free_tests(part, m, wander, scale),
             )
         )
         if k == iterations:
@@ -391,7 +498,9 @@ def closed_loop(
         say(f"iteration {k}: compensate")
         ok = m.valid
         region = ((m.u[ok].min(), m.u[ok].max()), (m.v[ok].min(), m.v[ok].max()))
-        field, prior, share = rigid_filter(part, m, m.decomposition.field, prior, wander)
+        field, prior, share = rigid_filter(
+            part, m, m.decomposition.field, prior, wander, scale=scale
+        )
         its[-1] = replace(its[-1], rigid_share=share)
         # Each cut's field moves the envelope of the path that was cut (see compensate_path).
         if response is None:
@@ -416,6 +525,8 @@ def closed_loop(
         "random_sigma_mm": s,
         "coefficients": p,
         "points": n,
+        "repeat_scale": scale,
+        "repeat_scale_dof": scale_dof,
     }
     return LoopResult(part, tuple(its), floor, parts)
 

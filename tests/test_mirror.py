@@ -366,7 +366,13 @@ def test_rigid_filter_mirrors_the_kalman_share_of_the_rigid_part():
     everything is mirrored; with a prior equal to the measurement's noise covariance R
     half of it is (K = R (2R)^-1), the non-rigid part is untouched, and the posterior is
     R / 2 plus the applied correction's gain-error term."""
-    from compensation.loop import GAIN_ERROR, _noise_terms, rigid_filter, rigid_signature
+    from compensation.loop import (
+        GAIN_ERROR,
+        RigidPrior,
+        _noise_terms,
+        rigid_filter,
+        rigid_signature,
+    )
     from compensation.world import simulate
     from metrology.report import measure
 
@@ -396,8 +402,80 @@ def test_rigid_filter_mirrors_the_kalman_share_of_the_rigid_part():
     def q(a):  # the gain-error term of an applied correction a
         return GAIN_ERROR**2 * (np.outer(a, a) + a @ np.linalg.solve(R, a) / 6 * R)
 
-    np.testing.assert_allclose(post0, R + q(r), rtol=1e-9)
-    f1, post1, share1 = rigid_filter(part, m, field, R)
+    np.testing.assert_allclose(post0.known, R, rtol=1e-9)
+    np.testing.assert_allclose(post0.gain, q(r), rtol=1e-9)
+    f1, post1, share1 = rigid_filter(part, m, field, RigidPrior(R, np.zeros((6, 6))))
     np.testing.assert_allclose(f1(u, v), field(u, v) - rigid_signature(part, r / 2)(u, v))
     assert share1 == pytest.approx(0.5)
-    np.testing.assert_allclose(post1, R / 2 + q(r / 2), rtol=1e-9)
+    np.testing.assert_allclose(post1.known, R / 2, rtol=1e-9)
+    np.testing.assert_allclose(post1.gain, q(r / 2), rtol=1e-9)
+    # A noise scale from repeat cuts scales R: with the prior R, K = R (R + 2 R)^-1.
+    _, post2, share2 = rigid_filter(part, m, field, RigidPrior(R, np.zeros((6, 6))), scale=2.0)
+    assert share2 == pytest.approx(1 / 3)
+    np.testing.assert_allclose(post2.known, 2 * R / 3, rtol=1e-9)
+
+
+def test_gain_scale_is_the_maximum_likelihood_scale():
+    """Against the Gaussian likelihood of r ~ N(0, known + b gain + R) on a fine grid of b,
+    evaluated directly (log det and solve, no eigenvectors)."""
+    from compensation.loop import gain_scale
+
+    rng = np.random.default_rng(5)
+
+    def spd(scale):
+        A = rng.standard_normal((6, 6))
+        return scale * (A @ A.T + 0.1 * np.eye(6))
+
+    known, R = spd(1.0), spd(1.0)
+    a = rng.standard_normal(6)
+    gain = np.outer(a, a) + 0.2 * R
+    grid = np.linspace(0, 100, 200_001)
+    for b_true in (0.0, 3.0, 30.0):
+        C = known + b_true * gain + R
+        r = np.linalg.cholesky(C) @ rng.standard_normal(6)
+
+        def nll(b, r=r):
+            M = known + b * gain + R
+            return np.linalg.slogdet(M)[1] + r @ np.linalg.solve(M, r)
+
+        ref = grid[np.argmin([nll(b) for b in grid[::100]]) * 100]
+        fine = grid[max(0, np.searchsorted(grid, ref) - 100) : np.searchsorted(grid, ref) + 101]
+        ref = fine[np.argmin([nll(b) for b in fine])]
+        b = gain_scale(r, known, gain, R)
+        assert nll(b) <= nll(ref) + 1e-6
+        assert b == pytest.approx(ref, abs=2e-3)
+
+
+def test_repeat_scale_is_the_spread_of_repeat_cuts_against_the_stated_noise():
+    """Parts whose rigid parts differ by draws of N(0, c R): the scale is tr(R^-1 S) / 6 of
+    their sample covariance S (c = 2: 2 within 5 % over 400 parts), never below 1."""
+    from dataclasses import replace
+
+    from compensation.loop import _rigid_rows, repeat_scale, rigid_part
+    from compensation.world import simulate
+    from metrology.report import measure
+
+    part = load_part(XIONG)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = simulate(part, load_cell(CELL), load_world(WORLD, part))
+        m = measure(part, sim.points, max_patches=4)
+    X = _rigid_rows(part, m)
+    R = rigid_part(part, m)[1]
+    L = np.linalg.cholesky(R)
+    rng = np.random.default_rng(8)
+    for c, k in ((2.0, 400), (0.3, 50)):
+        th = (L @ rng.standard_normal((6, k))).T * np.sqrt(c)
+        parts = []
+        for t in th:
+            e = m.error.copy()
+            e[m.valid] += X @ t
+            parts.append(replace(m, error=e))
+        scale, dof = repeat_scale(part, parts)
+        S = np.cov(th.T)
+        assert dof == 6 * (k - 1)
+        assert scale == pytest.approx(max(1.0, np.trace(np.linalg.solve(R, S)) / 6), rel=1e-6)
+        if c > 1:
+            assert scale == pytest.approx(c, rel=0.05)
+        else:
+            assert scale == 1.0
