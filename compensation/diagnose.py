@@ -111,6 +111,9 @@ _SHARE_PARTIAL = 0.5  # a candidate "partly explains" a residual it reduces this
 CHECK_TOP = 3  # candidates refitted by full simulation at most
 CHECK_BIC = 10.0  # ... when their linearised BIC is this close to the best one's
 EVIDENCE_BIC = 2.0  # two candidates this close in BIC are not told apart by the data
+# Samples searched either side of a hinted generating sample (a refit moves it by one at
+# most on the samples' 4 ms; the search's edge falls back to the full one).
+HINT_WINDOW = 3
 
 
 # --- prediction ---------------------------------------------------------------------------
@@ -177,11 +180,11 @@ def generating_samples(
     sample that generates the machined surface there. Searched over ``window`` samples
     (default: a cutter radius of path) either side of the sample whose axis passes
     nearest. ``hint`` (k,): the answer for nearly the same poses (a refit of the model
-    moves them by micrometres): then only 8 samples either side of it are searched, and
-    the points whose best lies on that window's edge are searched in full."""
+    moves them by micrometres): then only ``HINT_WINDOW`` samples either side of it are
+    searched, and the points whose best lies on that window's edge are searched in full."""
     if hint is not None and len(hint) == len(x):
-        j = _deepest_entry(part, T, radius, x, n, np.clip(hint, 0, len(T) - 1), 8)
-        edge = np.abs(j - hint) >= 8
+        j = _deepest_entry(part, T, radius, x, n, np.clip(hint, 0, len(T) - 1), HINT_WINDOW)
+        edge = np.abs(j - hint) >= HINT_WINDOW
         if edge.any():
             j[edge] = generating_samples(part, T, radius, x[edge], n[edge], window)
         return j
@@ -333,8 +336,9 @@ def _low_rank(C: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     lam, V = np.linalg.eigh(C.T @ C)
     s = np.sqrt(np.clip(lam, 0.0, None))
     keep = s > max(1e-6 * max(sigma, 1e-300), 1e-6 * s.max(initial=0.0))
-    U = (C @ V[:, keep]) / s[keep]
-    return U[:, ::-1], s[keep][::-1]
+    V, s = V[:, keep][:, ::-1], s[keep][::-1]
+    # Contiguous: a reversed view slows every later product with U four times.
+    return np.ascontiguousarray((C @ V) / s), np.ascontiguousarray(s)
 
 
 def path_factor(t: np.ndarray, n: np.ndarray, sigma: float, tau: float) -> np.ndarray:
@@ -555,12 +559,15 @@ def _solve(
     hi_c=None,
     starts=(),
     max_nfev=30,
+    const_jac=False,
 ):
     """Fit y ~ sig(theta) + Xf beta by bounded (whitened) least squares: linear when sig is
-    None (Xf alone), else Gauss-Newton from th0 and every start in ``starts``."""
+    None (Xf alone), else Gauss-Newton from th0 and every start in ``starts``
+    (``const_jac``: jac does not depend on theta, so it is whitened once)."""
     n = y.size
     pf = Xf.shape[1]
     yw = noise.whiten(y)
+    Jw0 = None
     if sig is None:
         if pf:
             res = lsq_linear(noise.whiten(Xf), yw, bounds=(lo_f, hi_f))
@@ -570,12 +577,13 @@ def _solve(
         theta, J = np.zeros(0), Xf
     else:
         pc = th0.size
+        Jw0 = -noise.whiten(np.hstack([jac(th0), Xf])) if const_jac else None
 
         def fun(x):
             return noise.whiten(y - sig(x[:pc]) - Xf @ x[pc:])
 
         def jf(x):
-            return -noise.whiten(np.hstack([jac(x[:pc]), Xf]))
+            return Jw0 if const_jac else -noise.whiten(np.hstack([jac(x[:pc]), Xf]))
 
         lo, hi = np.r_[lo_c, lo_f], np.r_[hi_c, hi_f]
         best = None
@@ -594,7 +602,7 @@ def _solve(
     rw = noise.whiten(resid)
     rss = float(rw @ rw)
     k = J.shape[1]
-    Jw = noise.whiten(J)
+    Jw = -Jw0 if sig is not None and const_jac else noise.whiten(J)
     s2 = rss / max(n - k, 1)
     cov = s2 * np.linalg.pinv(Jw.T @ Jw) if k else np.zeros((0, 0))
     return _Fit(theta, beta, resid, J, rss, cov, ok, msg)
@@ -625,8 +633,11 @@ def _point_noise(part, cell, model, program, dexels, cache, m, x_s, n_s):
     pred = cache.get(key)
     if pred is None:
         pred = cache[key] = predict(part, program, build_effects(model, part, cell), dexels)
-    hint = cache.get(_hint_key(x_s))
-    return wander_noise(part, m, pred.execution, model.path_noise, x_s, n_s, hint)
+    # The generating samples serve as the contact map's hint too (a second full search).
+    run, hkey = pred.execution, _hint_key(x_s)
+    j = generating_samples(part, run.T_part_tool, run.radius, x_s, n_s, hint=cache.get(hkey))
+    cache[hkey] = j
+    return wander_noise(part, m, run, model.path_noise, x_s, n_s, samples=j)
 
 
 def _hint_key(x: np.ndarray) -> tuple:
@@ -636,14 +647,19 @@ def _hint_key(x: np.ndarray) -> tuple:
     return ("generating samples", hashlib.blake2b(np.ascontiguousarray(x).tobytes()).hexdigest())
 
 
-def wander_noise(part, m, run, path_noise, x_s, n_s, hint=None):
+def wander_noise(part, m, run, path_noise, x_s, n_s, hint=None, samples=None):
     """(white sigma mm, path factor P) of measured points x_s, n_s (k, 3) that the
     execution ``run`` cut, under a path repeatability ``path_noise`` (sigma mm, corr_time
     s): P at the times its cutter generates the points, and the white sigma the
     decomposition's less the wander's share, but not below the tracker's own noise on the
-    datum faces (pooled plane-fit sigma). ``hint``: see :func:`generating_samples`."""
+    datum faces (pooled plane-fit sigma). ``hint``: see :func:`generating_samples`;
+    ``samples``: the generating samples, already found."""
     sigma = float(m.decomposition.sigma)
-    j = generating_samples(part, run.T_part_tool, run.radius, x_s, n_s, hint=hint)
+    j = (
+        generating_samples(part, run.T_part_tool, run.radius, x_s, n_s, hint=hint)
+        if samples is None
+        else samples
+    )
     P = path_factor(run.context.t[j], n_s, *path_noise)
     planes = m.alignment.coarse.planes if m.alignment.coarse is not None else ()
     dof = sum(p.centres.count - 3 for p in planes)
@@ -1018,7 +1034,17 @@ def _fit_candidate(name, cls, cmap, y, Xf, lo_f, hi_f, noise, rng):
         if not blind.any() and np.linalg.norm(sig(th0) - s_lin) <= 0.05 * np.linalg.norm(s_lin):
             # First order is within 5 % at the fit: the linear solution stands.
             return eff, _solve(
-                y, Xf, lo_f, hi_f, noise, lambda th: X @ (th - ref), lambda th: X, th0, lo_c, hi_c
+                y,
+                Xf,
+                lo_f,
+                hi_f,
+                noise,
+                lambda th: X @ (th - ref),
+                lambda th: X,
+                th0,
+                lo_c,
+                hi_c,
+                const_jac=True,
             )
         # Parameters the first-order fit cannot see (e.g. a time constant when the drift is
         # zero) start from a seeded spread over their bounds, log-uniform over decades.
@@ -1032,7 +1058,9 @@ def _fit_candidate(name, cls, cmap, y, Xf, lo_f, hi_f, noise, rng):
                 elif blind[i]:
                     s[i] = rng.uniform(a, b)
             starts.append(s)
-    return eff, _solve(y, Xf, lo_f, hi_f, noise, sig, jac, th0, lo_c, hi_c, starts)
+    return eff, _solve(
+        y, Xf, lo_f, hi_f, noise, sig, jac, th0, lo_c, hi_c, starts, const_jac=cls.linear
+    )
 
 
 def diagnose(

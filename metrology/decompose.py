@@ -76,6 +76,7 @@ __all__ = [
     "ErrorField",
     "decompose",
     "field_design",
+    "refit",
     "uniform_knots",
 ]
 
@@ -376,6 +377,17 @@ def _check_options(test, alternative, growth, z_crit, max_patches) -> None:
         raise ValueError(f"z_crit must be positive, got {z_crit}")
     if max_patches < 1:
         raise ValueError(f"max_patches must be at least 1, got {max_patches}")
+
+
+def refit(
+    u: np.ndarray, v: np.ndarray, e: np.ndarray, field: ErrorField
+) -> tuple[np.ndarray, np.ndarray]:
+    """(residuals (N,), leverage (N,)) of the least-squares field on ``field``'s knots
+    fitted to errors e at (u, v) inside them: a decomposition's last fit redone on fewer
+    points, without the refinement's tests (what gross-outlier rejection needs)."""
+    f = design_factor(field_design(*_params(u, v, field.domain), field.knots_u, field.knots_v))
+    e = np.asarray(e, float)
+    return e - f.design @ f.coefficients(e), f.leverages()
 
 
 def decompose(

@@ -27,7 +27,7 @@ from cam.distance import signed_distance
 from cam.errormap import draw_error_map, error_csv, error_mesh, png_bytes
 from cam.part import Part
 from metrology.align import AlignmentResult, align
-from metrology.decompose import Decomposition, decompose
+from metrology.decompose import Decomposition, decompose, refit
 from metrology.importers import FEATURE_SURFACE
 from metrology.points import PointSet
 
@@ -132,13 +132,20 @@ def measure(
         )
         if reject is None:
             break
-        r = dec.random
-        sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
-        bad = np.abs(r) > reject * max(sigma, 1e-12)
-        bad |= _unchecked_outliers(fp.foot[valid], error[valid], dec.leverage, reject * sigma)
-        if not bad.any():
+        # Reject on this field's knots until nothing is left to reject, then split again:
+        # a full split per pass was three quarters of a 1e5-point measurement.
+        r, h, removed = dec.random, dec.leverage, False
+        while True:
+            sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
+            bad = np.abs(r) > reject * max(sigma, 1e-12)
+            bad |= _unchecked_outliers(fp.foot[valid], error[valid], h, reject * sigma)
+            if not bad.any():
+                break
+            valid[np.flatnonzero(valid)[bad]] = False
+            removed = True
+            r, h = refit(fp.u[valid], fp.v[valid], error[valid], dec.field)
+        if not removed:
             break
-        valid[np.flatnonzero(valid)[bad]] = False
     labels = tuple(points.labels[i] for i in idx)
     rejected = tuple(
         lab for lab, ok, e in zip(labels, valid, error, strict=True) if not ok and np.isfinite(e)

@@ -70,12 +70,14 @@ def ui(part, cell, points, model, world, host, port, data_dirs, out_dir) -> None
         data_dirs=data_dirs,
         out_dir=out_dir,
     )
-    click.echo(f"robomill ui: {app.url}  (Ctrl+C stops it)")
 
     def stop(signum, frame):
         raise SystemExit(0)
 
-    signal.signal(signal.SIGTERM, stop)  # a service manager's stop: close the port cleanly
+    # A service manager's stop closes the port cleanly; installed before the URL is
+    # printed, since whoever reads it may stop the server at once.
+    signal.signal(signal.SIGTERM, stop)
+    click.echo(f"robomill ui: {app.url}  (Ctrl+C stops it)")
     try:
         while True:
             time.sleep(3600)
