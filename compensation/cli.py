@@ -596,6 +596,12 @@ def _run_loop(
         f"{(1 - last.max_abs / first.max_abs):.1%} lower; non-repeatable floor "
         f"{res.floor * 1000:.1f} um"
     )
+    fp = res.floor_parts
+    if fp.get("repeat_scale_dof"):
+        click.echo(
+            f"  noise of the frame-free tests and the filter x {fp['repeat_scale']:.2f} "
+            f"(the floor's repeat cuts, {fp['repeat_scale_dof']} dof)"
+        )
     for msg in sorted({str(w.message) for w in caught if "radial depth" in str(w.message)})[:1]:
         click.echo(f"  note: {msg}")
     if last.warnings and "loop stops" in last.warnings[-1]:

@@ -131,6 +131,14 @@ def write_loop_report(out_dir: str | Path, res) -> Path:
         "projected out; rigid z: the errors' rigid-motion part against what the frame's "
         "error explains (one-sided; critical value 2.33 for all three).",
     ]
+    fp = res.floor_parts
+    if fp.get("repeat_scale_dof"):
+        lines.append(
+            f"The noise of the two frame-free tests and of the rigid filter is scaled by "
+            f"{fp['repeat_scale']:.2f}: how much more the floor's repeat cuts spread than the "
+            f"frame, the probing and the stated wander say ({fp['repeat_scale_dof']} degrees "
+            "of freedom)."
+        )
     gains = [f"{it.model_gain:.3f}" for it in its if np.isfinite(it.model_gain)]
     if gains:
         lines += [
