@@ -251,10 +251,6 @@ class RigidPrior:
     known: np.ndarray
     gain: np.ndarray
 
-    @property
-    def total(self) -> np.ndarray:
-        return self.known + self.gain
-
 
 def gain_scale(r: np.ndarray, known: np.ndarray, gain: np.ndarray, R: np.ndarray) -> float:
     """Maximum-likelihood scale b >= 0 (at most 100) of the gain-error covariance from the

@@ -133,7 +133,7 @@ def measure(
         if reject is None:
             break
         # Reject on this field's knots until nothing is left to reject, then split again:
-        # a full split per pass was three quarters of a 1e5-point measurement.
+        # a full split per pass took most of a 1e5-point measurement's time.
         r, h, removed = dec.random, dec.leverage, False
         while True:
             sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
