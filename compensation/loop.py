@@ -33,6 +33,7 @@ import numpy as np
 
 from cam.part import Part
 from cam.plan import plan_tool_path
+from compensation.diagnose import Z_CRIT
 from compensation.mirror import compensate_path, compensate_with_response
 from compensation.world import World, simulate
 from metrology.moran import inverse_distance_weights, moran_residuals
@@ -394,7 +395,8 @@ def closed_loop(
     model=None,
 ) -> LoopResult:
     """Run the loop: the nominal cut, then up to ``iterations`` compensated ones; it stops
-    early when a compensated cut measures worse than the one before (``floor_runs``
+    early when a compensated cut measures worse than the one before, or when both
+    frame-free tests (:func:`frame_free_tests`) find nothing systematic in it (``floor_runs``
     below 2 skip the floor, which is then NaN). The systematic
     field that is mirrored has at most ``max_patches`` patches (see
     :data:`COMPENSATION_PATCHES`). ``progress`` (callable taking a message) reports each
@@ -490,6 +492,13 @@ def closed_loop(
             # Compensating again would add a field fitted mostly to what does not repeat.
             say(f"iteration {k}: the measured error rose, the loop stops")
             its[-1] = _with_warnings(its[-1], ("the measured error rose: the loop stops",))
+            break
+        if k >= 1 and max(its[-1].moran_z_frame, its[-1].rigid_z) < Z_CRIT:
+            # Nothing systematic is left to mirror: another cut would only mirror this
+            # part's noise into the next (on the blade the third compensation did, and the
+            # frame-out Z went from 0.14 to 3.12).
+            say(f"iteration {k}: no systematic error left, the loop stops")
+            its[-1] = _with_warnings(its[-1], ("no systematic error left: the loop stops",))
             break
         say(f"iteration {k}: compensate")
         ok = m.valid

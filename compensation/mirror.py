@@ -28,6 +28,7 @@ __all__ = [
     "CompensatedPath",
     "CompensationWarning",
     "ModelCompensation",
+    "along_rulings",
     "compensate_path",
     "compensate_with_response",
     "envelope_offset",
@@ -105,6 +106,22 @@ def envelope_offset(
     return swept_distance(X, t - extend * a, a, R, L + 2 * extend)
 
 
+def along_rulings(field: Field, u: np.ndarray, v: np.ndarray, span, samples: int = 9):
+    """(k,) mm: the straight-line part along the rulings of ``field`` at (u, v) (k,): per u,
+    the least-squares line in v through the field at ``samples`` points of ``span``
+    (v0, v1), evaluated at v (continued as a line beyond the span). A straight flank cutter
+    moves its contact with a ruling by an offset and a tilt, nothing more: the rest of a
+    measured field (on the twisted blade 9.9 um RMS and 47 um at most of field / gain, most
+    of it the noise that 5 coefficients in v fit to 7 rows of points) no fit can follow, and
+    the minimax fit that tried stood still 30 um from its targets over the whole grid."""
+    u, v = np.asarray(u, float), np.asarray(v, float)
+    vs = np.linspace(span[0], span[1], samples)
+    F = np.asarray(field(np.repeat(u, samples), np.tile(vs, u.size)), float).reshape(-1, samples)
+    A = np.column_stack([np.ones(samples), vs - vs.mean()])
+    coef = np.linalg.lstsq(A, F.T, rcond=None)[0]  # (2, k)
+    return coef[0] + coef[1] * (v - vs.mean())
+
+
 def compensate_path(
     part: Part,
     field: Field,
@@ -126,7 +143,9 @@ def compensate_path(
     fit once every target is that close: 1 um, far below what the measured field is known
     to (the nominal path's fit goes to 0.1 um). ``region`` ((u0, u1), (v0, v1)) is where
     the field was measured (default: the whole domain); beyond it the field is held at
-    its value on the region's edge rather than extrapolated.
+    its value on the region's edge along the cut rather than extrapolated. Along each
+    ruling only the field's straight-line part is mirrored (:func:`along_rulings`), the
+    part a straight cutter can follow; ``predicted`` keeps the rest.
 
     The targets are the envelope points of ``previous`` moved by the mirrored field,
     S + (c - e_s) n with c the envelope's offset from S; the minimax fit starts from the
@@ -153,10 +172,15 @@ def compensate_path(
         # 0.3 mm (the second compensation of twisted-blade then missed them by 0.1 mm).
         c = envelope_offset(previous, U, V, extend=part.tool.radius)
 
-        # Beyond the region the field is held at its edge value: targets over the whole
-        # surface keep the axis curves from drifting where nothing was measured.
+        # Beyond the region the field is held at its edge value along the cut: targets
+        # over the whole surface keep the axis curves from drifting where nothing was
+        # measured. Along each ruling only its straight-line part is mirrored.
+        e_line = along_rulings(field, np.clip(U, u0, u1), V, (v0, v1))
+        span = (V >= v0) & (V <= v1)
+        bent = np.asarray(field(np.clip(U, u0, u1)[span], V[span]), float) - e_line[span]
+
         def moved(u, v):
-            return np.asarray(field(np.clip(u, u0, u1), np.clip(v, v0, v1)), float) - c
+            return e_line - c
 
         targets = mirror_points(part.surface, moved, U, V)
         path = plan_tool_path(
@@ -183,6 +207,12 @@ def compensate_path(
         found.append(
             f"the compensated radial depth runs from {radial.min():.3f} to {radial.max():.3f} "
             f"mm, outside the {lo:g} to {hi:g} mm the paper compensated with"
+        )
+    if bent.size and np.abs(bent).max() > FIT_WARN:
+        found.append(
+            f"the measured field bends along the rulings by up to {np.abs(bent).max():.3f} mm "
+            "beyond a straight line: a straight cutter cannot follow that part, it stays in "
+            "the predicted error"
         )
     if path.fit.objective > FIT_WARN:
         # The fit's stall test calls a fit that stopped improving converged: say when the

@@ -70,12 +70,16 @@ def test_compensated_envelope_moves_by_minus_the_field():
 
 def test_a_field_no_ruled_envelope_can_follow_is_reported():
     """A step of 0.2 mm across the flank height (v): a straight cutter cannot bend along
-    its ruling, so the fit stalls about 0.1 mm from its targets and says so."""
+    its ruling, so only the step's straight-line part is mirrored (which the fit reaches),
+    the compensation says so, and the predicted error keeps the rest (about 0.1 mm).
+    Mirrored whole, the fit stalled about 0.1 mm from its targets."""
     part = load_part(XIONG)
     nominal = plan_tool_path(part, check_grid=(40, 8))
-    with pytest.warns(CompensationWarning, match="misses its targets"):
+    with pytest.warns(CompensationWarning, match="bends along the rulings by up to"):
         comp = compensate_path(part, lambda u, v: 0.1 * np.sign(v - 0.5), nominal)
-    assert comp.path.fit.objective > 0.05
+    assert comp.path.fit.objective < 0.01
+    p = comp.predicted[np.isfinite(comp.predicted)]
+    assert 0.06 < np.abs(p).max() < 0.15
 
 
 def test_compensation_is_relative_to_the_path_that_was_cut():
@@ -413,6 +417,29 @@ def test_rigid_filter_mirrors_the_kalman_share_of_the_rigid_part():
     _, post2, share2 = rigid_filter(part, m, field, RigidPrior(R, np.zeros((6, 6))), scale=2.0)
     assert share2 == pytest.approx(1 / 3)
     np.testing.assert_allclose(post2.known, 2 * R / 3, rtol=1e-9)
+
+
+def test_along_rulings_keeps_the_straight_line_part_of_the_field():
+    """A field linear along v is kept as it is (beyond the span too); of a curved one, the
+    least-squares line through its samples over the span (np.polyfit as the reference)."""
+    from compensation.mirror import along_rulings
+
+    rng = np.random.default_rng(2)
+    u, v = rng.uniform(0, 1, 40), rng.uniform(0, 1, 40)
+
+    def line(uu, vv):
+        return 0.01 * np.sin(3 * uu) + 0.02 * uu * vv
+
+    np.testing.assert_allclose(along_rulings(line, u, v, (0.1, 0.9)), line(u, v), atol=1e-15)
+
+    def curved(uu, vv):
+        return line(uu, vv) + 0.03 * (vv - 0.2) ** 3
+
+    got = along_rulings(curved, u, v, (0.1, 0.9))
+    vs = np.linspace(0.1, 0.9, 9)
+    for ui, vi, gi in zip(u, v, got, strict=True):
+        b, a = np.polyfit(vs, curved(np.full(9, ui), vs), 1)
+        assert gi == pytest.approx(a + b * vi, abs=1e-14)
 
 
 def test_gain_scale_is_the_maximum_likelihood_scale():
