@@ -111,7 +111,7 @@ def along_rulings(field: Field, u: np.ndarray, v: np.ndarray, span, samples: int
     the least-squares line in v through the field at ``samples`` points of ``span``
     (v0, v1), evaluated at v (continued as a line beyond the span). A straight flank cutter
     moves its contact with a ruling by an offset and a tilt, nothing more: the rest of a
-    measured field (on the twisted blade 9.9 um RMS and 47 um at most of field / gain, most
+    measured field (on the twisted blade 9.9 um RMS and 47 um at most of field / gain, part
     of it the noise that 5 coefficients in v fit to 7 rows of points) no fit can follow, and
     the minimax fit that tried stood still 30 um from its targets over the whole grid."""
     u, v = np.asarray(u, float), np.asarray(v, float)
