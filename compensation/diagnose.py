@@ -647,16 +647,16 @@ def _hint_key(x: np.ndarray) -> tuple:
     return ("generating samples", hashlib.blake2b(np.ascontiguousarray(x).tobytes()).hexdigest())
 
 
-def wander_noise(part, m, run, path_noise, x_s, n_s, hint=None, samples=None):
+def wander_noise(part, m, run, path_noise, x_s, n_s, samples=None):
     """(white sigma mm, path factor P) of measured points x_s, n_s (k, 3) that the
     execution ``run`` cut, under a path repeatability ``path_noise`` (sigma mm, corr_time
     s): P at the times its cutter generates the points, and the white sigma the
     decomposition's less the wander's share, but not below the tracker's own noise on the
-    datum faces (pooled plane-fit sigma). ``hint``: see :func:`generating_samples`;
-    ``samples``: the generating samples, already found."""
+    datum faces (pooled plane-fit sigma). ``samples``: the points' generating samples
+    (:func:`generating_samples`), when already found."""
     sigma = float(m.decomposition.sigma)
     j = (
-        generating_samples(part, run.T_part_tool, run.radius, x_s, n_s, hint=hint)
+        generating_samples(part, run.T_part_tool, run.radius, x_s, n_s)
         if samples is None
         else samples
     )
@@ -912,11 +912,11 @@ class Diagnosis:
         }
 
 
-def _regions(part, uv, resid, noise, orient, zc) -> tuple[tuple[dict, ...], tuple]:
+def _regions(part, uv, x_s, resid, noise, orient, zc) -> tuple[tuple[dict, ...], tuple]:
     """Connected regions of the residual's systematic field beyond zc standard errors."""
     from scipy import ndimage
 
-    x_s = part.surface.evaluate(uv[:, 0], uv[:, 1])  # weights over the foot points
+    # Weights over the foot points x_s (k, 3), as in the measurement.
     dec = decompose(uv[:, 0], uv[:, 1], resid, coords=x_s, domain=part.surface.domain)
     f = dec.field
     (u_lo, u_hi), (v_lo, v_hi) = (
@@ -1186,7 +1186,7 @@ def diagnose(
     regions, grid = (), None
     if systematic:
         say("where it fails")
-        regions, grid = _regions(part, uv, resid, noise, orient, Z_CRIT)
+        regions, grid = _regions(part, uv, x_s, resid, noise, orient, Z_CRIT)
     lap("regions")
 
     # Candidates: every repeatable effect the model does not have.
