@@ -496,7 +496,8 @@ def simulate(part, cell_file, world_file, out_dir):
     type=click.IntRange(0, 20),
     default=4,
     show_default=True,
-    help="Cuts of the nominal program under other seeds, for the non-repeatable floor.",
+    help="Repeat cuts of the nominal program under other seeds: the non-repeatable floor "
+    "and the cut's noise (0 or 1: neither).",
 )
 @click.option(
     "--ilc",
@@ -597,6 +598,14 @@ def _run_loop(
         f"{res.floor * 1000:.1f} um"
     )
     fp = res.floor_parts
+    if fp.get("shared_sigma_mm") is not None:
+        click.echo(
+            "  noise shared along the rulings (cut at one instant) "
+            f"{fp['shared_sigma_mm'] * 1000:.1f} um, correlation time "
+            f"{fp['shared_corr_time_s']:.2f} s (the floor's repeat cuts)"
+        )
+        if not fp.get("shared_converged", True):
+            click.echo(f"  note: that fit did not converge ({fp.get('shared_message')})")
     if fp.get("repeat_scale_dof"):
         click.echo(
             f"  noise of the frame-free tests and the filter x {fp['repeat_scale']:.2f} "

@@ -101,7 +101,11 @@ __all__ = [
     "generating_samples",
     "load_model",
     "nominal_program",
+    "path_factor",
     "predict",
+    "time_factor",
+    "wander_noise",
+    "white_sigma",
     "write_diagnosis",
 ]
 
@@ -341,16 +345,16 @@ def _low_rank(C: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray((C @ V) / s), np.ascontiguousarray(s)
 
 
-def path_factor(t: np.ndarray, n: np.ndarray, sigma: float, tau: float) -> np.ndarray:
-    """(k, r) low-rank factor P of the covariance of the robot's path wander at points cut
-    at times t (k,) s with outward normals n (k, 3): P P^T ~ sigma^2 exp(-|t_i - t_j| / tau)
-    (n_i . n_j), the normal part of a per-axis first-order (exponential) process of sigma
-    mm and correlation time tau s (:func:`compensation.effects.library.smooth_noise`).
-    The kernel is eigendecomposed on a time grid of tau / 8 (interpolated linearly to t),
-    keeping the components that carry 99.8 % of its trace (off by 1.8 % of its norm in the test)."""
+def time_factor(t: np.ndarray, tau: float) -> np.ndarray:
+    """(k, r) low-rank factor F of the correlation of a unit-variance first-order
+    (exponential) process at times t (k,) s with correlation time tau s: F F^T ~
+    exp(-|t_i - t_j| / tau) (:func:`compensation.effects.library.smooth_noise`). The
+    kernel is eigendecomposed on a time grid of tau / 8 (interpolated linearly to t),
+    keeping the components that carry 99.8 % of its trace (off by 1.8 % of its norm in
+    the test of :func:`path_factor`)."""
     t = np.asarray(t, float)
-    if sigma <= 0 or t.size == 0:
-        return np.zeros((t.size, 0))
+    if t.size == 0:
+        return np.zeros((0, 0))
     t0, span = float(t.min()), float(np.ptp(t))
     m = int(min(max(math.ceil(span / (tau / 8)) + 1, 2), 800))
     h = span / (m - 1) if span > 0 else 1.0
@@ -362,7 +366,18 @@ def path_factor(t: np.ndarray, n: np.ndarray, sigma: float, tau: float) -> np.nd
     pos = np.clip((t - t0) / h, 0, m - 1)
     i0 = np.minimum(pos.astype(int), m - 2) if m > 1 else np.zeros(t.size, int)
     w = (pos - i0)[:, None]
-    phi = (1 - w) * V[i0] + w * V[np.minimum(i0 + 1, m - 1)]
+    return (1 - w) * V[i0] + w * V[np.minimum(i0 + 1, m - 1)]
+
+
+def path_factor(t: np.ndarray, n: np.ndarray, sigma: float, tau: float) -> np.ndarray:
+    """(k, r) low-rank factor P of the covariance of the robot's path wander at points cut
+    at times t (k,) s with outward normals n (k, 3): P P^T ~ sigma^2 exp(-|t_i - t_j| / tau)
+    (n_i . n_j), the normal part of a per-axis first-order (exponential) process of sigma
+    mm and correlation time tau s (:func:`time_factor`)."""
+    t = np.asarray(t, float)
+    if sigma <= 0 or t.size == 0:
+        return np.zeros((t.size, 0))
+    phi = time_factor(t, tau)
     return sigma * np.hstack([n[:, a : a + 1] * phi for a in range(3)])
 
 
@@ -654,20 +669,28 @@ def wander_noise(part, m, run, path_noise, x_s, n_s, samples=None):
     decomposition's less the wander's share, but not below the tracker's own noise on the
     datum faces (pooled plane-fit sigma). ``samples``: the points' generating samples
     (:func:`generating_samples`), when already found."""
-    sigma = float(m.decomposition.sigma)
     j = (
         generating_samples(part, run.T_part_tool, run.radius, x_s, n_s)
         if samples is None
         else samples
     )
     P = path_factor(run.context.t[j], n_s, *path_noise)
+    return white_sigma(m, P), P
+
+
+def white_sigma(m, P: np.ndarray) -> float:
+    """The white point noise (mm) of the measurement ``m`` once the correlated noise of
+    factor P (k, r) is counted apart: the decomposition's random sigma less P's mean
+    variance, but not below the tracker's own noise on the datum faces (pooled plane-fit
+    sigma) nor a quarter of the decomposition's sigma."""
+    sigma = float(m.decomposition.sigma)
     planes = m.alignment.coarse.planes if m.alignment.coarse is not None else ()
     dof = sum(p.centres.count - 3 for p in planes)
     tracker = (
         math.sqrt(sum(p.centres.rms**2 * p.centres.count for p in planes) / dof) if dof else 0.0
     )
-    wander = float(np.sum(P**2)) / max(P.shape[0], 1)
-    return math.sqrt(max(sigma**2 - wander, tracker**2, 0.0625 * sigma**2)), P
+    shared = float(np.sum(P**2)) / max(P.shape[0], 1)
+    return math.sqrt(max(sigma**2 - shared, tracker**2, 0.0625 * sigma**2))
 
 
 def _bic(rss_w: float, n: int, k: int) -> float:

@@ -39,6 +39,7 @@ from compensation.world import World, simulate
 from metrology.moran import inverse_distance_weights, moran_residuals
 from metrology.report import Measurement, measure
 from robotprog.cell import Cell
+from robotprog.execution import execute
 from robotprog.ik import solve_path
 from robotprog.program import build_program
 
@@ -46,6 +47,8 @@ __all__ = [
     "COMPENSATION_PATCHES",
     "FEATURE_POINTS",
     "GAIN_ERROR",
+    "SHARED_TAUS",
+    "CutNoise",
     "Iteration",
     "LoopResult",
     "RigidPrior",
@@ -59,6 +62,7 @@ __all__ = [
     "rigid_part",
     "rigid_signature",
     "same_configuration",
+    "shared_noise",
     "write_loop",
 ]
 
@@ -94,7 +98,7 @@ class Iteration:
     measurement: Measurement
     warnings: tuple[str, ...]
     moran_z_frame: float = float("nan")  # the same test with the frame's signatures out
-    rigid_z: float = float("nan")  # the rigid-motion part against the frame's covariance
+    rigid_z: float = float("nan")  # the offset and rigid-motion part against the noise's
     model_gain: float = float("nan")  # the model's error change per envelope change (model=)
     rigid_share: float = float("nan")  # share of the measured rigid part mirrored (filter)
 
@@ -133,40 +137,112 @@ def _systematic_z(m: Measurement) -> float:
     return float(moran_residuals(e - e.mean(), w, np.ones((e.size, 1))).z)
 
 
+@dataclass(frozen=True, eq=False)
+class CutNoise:
+    """What does not repeat from one cut to the next besides the probing noise and the
+    measured frame's error, on the cut's clock.
+
+    execution : the cut (a :class:`robotprog.execution.Execution`): its times and cutter
+    poses tell which instant generates each measured point
+    (:func:`compensation.diagnose.generating_samples`).
+    path : (sigma mm, corr_time s) the robot's path wander as a model states it
+    (``PathRepeatability``), or None.
+    shared : (sigma mm, corr_time s) an error along the normal that the points cut at one
+    instant share, or None: a flank cutter generates a whole ruling at once, so anything
+    that moves it for a moment (the material's force scatter, vibration) moves the ruling
+    whole. Only repeat cuts show it (:func:`shared_noise`)."""
+
+    execution: object
+    path: tuple[float, float] | None = None
+    shared: tuple[float, float] | None = None
+
+    def times(self, part: Part, m: Measurement) -> np.ndarray:
+        """(k,) s: when the cut generated the k valid points of ``m``."""
+        from compensation.diagnose import generating_samples
+
+        ok = m.valid
+        run = self.execution
+        x_s = part.surface.evaluate(m.u[ok], m.v[ok])
+        n = part.surface.normals(m.u[ok], m.v[ok])
+        return run.context.t[generating_samples(part, run.T_part_tool, run.radius, x_s, n)]
+
+    def factor(self, part: Part, m: Measurement, t: np.ndarray | None = None) -> np.ndarray:
+        """(k, r) low-rank factor of this noise's covariance at the k valid points of ``m``
+        (generated at times ``t``, found when None); r = 0 when it states nothing."""
+        from compensation.diagnose import path_factor, time_factor
+
+        ok = m.valid
+        cols = [np.zeros((int(ok.sum()), 0))]
+        if self.path is None and self.shared is None:
+            return cols[0]
+        t = self.times(part, m) if t is None else t
+        if self.path is not None:
+            cols.append(path_factor(t, part.surface.normals(m.u[ok], m.v[ok]), *self.path))
+        if self.shared is not None and self.shared[0] > 0:
+            cols.append(self.shared[0] * time_factor(t, self.shared[1]))
+        return np.hstack(cols)
+
+
 def frame_free_tests(
-    part: Part, m: Measurement, wander=None, scale: float = 1.0
+    part: Part, m: Measurement, noise: CutNoise | None = None, scale: float = 1.0
 ) -> tuple[float, float]:
     """(Moran Z, rigid z) of the measured errors with the datum frame's error taken out of
     the test, as the diagnosis takes it (:mod:`compensation.diagnose`): the residual-
     corrected Moran Z with the constant and the six rigid-motion signatures of the frame
-    projected out, and the errors' part along those signatures against what the frame's
-    covariance (from the datum points' noise) explains, as a one-sided z. The frame's error
+    projected out, and the errors' part along a constant and those signatures against
+    what the noise explains (the frame's covariance from the datum points' noise, the
+    cut's, the white noise), as a one-sided z (:func:`_rigid_offset_z`). The frame's error
     is a smooth rigid motion of about 10 um at the surface, so the plain test finds it as
-    "structure" however well the part was cut; a rigid error of the part itself larger than
-    the frame's error still shows in the rigid z.
+    "structure" however well the part was cut; a rigid error or an offset of the part
+    itself larger than the noise's still shows in the rigid z.
 
-    ``wander`` (execution, (sigma mm, corr_time s)): the robot's path-to-path wander as a
-    model states it (``PathRepeatability``) and the execution whose times it runs on.
-    It is noise too, not error left to compensate: on a 15 mm blade cut in 7 s it moves
-    the whole part almost rigidly (the machining noise was 7 um RMS on xiong2020-blade),
-    so without it the rigid z reads the wander as a rigid error. It enters both tests'
-    covariance as in the diagnosis (:func:`compensation.diagnose.wander_noise`).
+    ``noise``: the cut's own noise (:class:`CutNoise`), the path wander a model states and
+    the error shared along the rulings that repeat cuts show. It is noise too, not error
+    left to compensate, and correlated: on a 15 mm blade cut in 7 s the wander moves the
+    whole part almost rigidly (the machining noise was 7 um RMS on xiong2020-blade), and on
+    the 140 mm twisted blade the cut's noise moved each ruling whole by 12 to 19 um RMS.
+    Without it the rigid z reads the wander as a rigid error and the Moran test the moved
+    rulings as a pattern (on the twisted blade the differences of repeat cuts, noise
+    alone, gave a frame-out Z of 1.4 to 4.3, mean 3.4 over eight). It enters both tests'
+    covariance as the wander does in the diagnosis
+    (:func:`compensation.diagnose.wander_noise`).
 
     ``scale`` multiplies the whole noise covariance: the repeat cuts' measured spread
     against it (:func:`repeat_scale`)."""
     from compensation.diagnose import _moran, _noise
 
-    rows, sigma, P, cov = _noise_terms(part, m, wander, scale)
+    rows, sigma, P, cov = _noise_terms(part, m, noise, scale)
     e = m.error[m.valid]
-    noise = _noise(sigma, rows, cov, P)
+    cov_e = _noise(sigma, rows, cov, P)
     z = _moran(
         e - e.mean(),
         inverse_distance_weights(m.feet[m.valid]),
         np.zeros((e.size, 0)),
         rows,
-        noise,
+        cov_e,
     )
-    return float(z), float(noise.frame_z(e - e.mean()))
+    return float(z), _rigid_offset_z(e, rows, cov_e)
+
+
+def _rigid_offset_z(e: np.ndarray, rows: np.ndarray, noise) -> float:
+    """One-sided normal z of the part of the errors e (k,) in the span of a constant and
+    the six rigid-motion signatures ``rows`` (k, 6), against the covariance the noise
+    gives that part: chi-square with the span's rank as degrees of freedom. The constant
+    is in the test: a uniform offset is error left too (the plain mirror's gain of 0.89 on
+    the cylinder section left one of about 20 um), and neither Moran test sees it."""
+    from scipy.stats import chi2, norm
+
+    X = np.column_stack([np.ones(e.size), rows])
+    size = np.linalg.norm(X, axis=0)
+    # A signature can vanish (c x n along the axis of a cylinder about it): drop it.
+    X = X[:, size > 0] / size[size > 0]
+    Q, s, _ = np.linalg.svd(X, full_matrices=False)
+    Q = Q[:, s > 1e-8 * s[0]]
+    c = Q.T @ e
+    G = noise.Uc.T @ Q * noise.sc[:, None]
+    V = noise.sigma**2 * np.eye(Q.shape[1]) + G.T @ G
+    q = float(c @ np.linalg.solve(V, c))
+    return float(norm.isf(max(chi2.sf(q, Q.shape[1]), 1e-300)))
 
 
 def _rigid_rows(part: Part, m: Measurement) -> np.ndarray:
@@ -176,30 +252,31 @@ def _rigid_rows(part: Part, m: Measurement) -> np.ndarray:
     return np.column_stack([n, np.cross(m.centres[ok], n)])
 
 
-def _noise_terms(part: Part, m: Measurement, wander=None, scale: float = 1.0):
-    """(rows (k, 6), white sigma mm, path factor P (k, r) or None, frame covariance (6, 6))
-    of the k valid points of ``m``: the rigid-motion signatures [n, c x n] of the ball
-    centres c, and the noise of the measured errors (see :func:`frame_free_tests`), its
-    covariance times ``scale``."""
-    from compensation.diagnose import datum_frame_covariance, wander_noise
+def _noise_terms(part: Part, m: Measurement, noise: CutNoise | None = None, scale: float = 1.0):
+    """(rows (k, 6), white sigma mm, cut noise factor P (k, r) or None, frame covariance
+    (6, 6)) of the k valid points of ``m``: the rigid-motion signatures [n, c x n] of the
+    ball centres c, and the noise of the measured errors (see :func:`frame_free_tests`),
+    its covariance times ``scale``."""
+    from compensation.diagnose import datum_frame_covariance, white_sigma
 
-    ok = m.valid
-    n = part.surface.normals(m.u[ok], m.v[ok])
     rows = _rigid_rows(part, m)
     sigma, P = float(m.decomposition.sigma), None
-    if wander is not None:
-        x_s = part.surface.evaluate(m.u[ok], m.v[ok])
-        sigma, P = wander_noise(part, m, wander[0], wander[1], x_s, n)
+    if noise is not None:
+        P = noise.factor(part, m)
+        if P.shape[1]:
+            sigma = white_sigma(m, P)
+        else:
+            P = None
     cov = datum_frame_covariance(part, m.points, m.T_part_tracker)
     k = math.sqrt(scale)
     return rows, k * sigma, None if P is None else k * P, scale * cov
 
 
-def rigid_part(part: Part, m: Measurement, wander=None, scale: float = 1.0):
+def rigid_part(part: Part, m: Measurement, noise: CutNoise | None = None, scale: float = 1.0):
     """(r (6,), R (6, 6)): the least-squares rigid-motion coordinates (v mm, w rad) of the
     measured errors at the valid points and the covariance the noise gives them (the
-    frame's, the wander's and the white noise's, times ``scale``)."""
-    rows, sigma, P, cov = _noise_terms(part, m, wander, scale)
+    frame's, the cut's and the white noise's, times ``scale``)."""
+    rows, sigma, P, cov = _noise_terms(part, m, noise, scale)
     pinv = np.linalg.pinv(rows)
     A = pinv * sigma
     R = cov + A @ A.T
@@ -209,16 +286,118 @@ def rigid_part(part: Part, m: Measurement, wander=None, scale: float = 1.0):
     return pinv @ m.error[m.valid], R
 
 
-def repeat_scale(part: Part, measurements, wander=None) -> tuple[float, int]:
+# Correlation times (s) tried for the noise shared along the rulings: from much less than
+# one sample row's cutting time to more than the whole cut of a small part.
+SHARED_TAUS = tuple(np.geomspace(0.02, 5.0, 13))
+
+
+def shared_noise(
+    part: Part, measurements, noise: CutNoise, max_points: int = 1500
+) -> tuple[tuple[float, float], dict]:
+    """((sigma mm, corr_time s), info): the error shared by the points cut at one instant
+    (see :class:`CutNoise`), by maximum likelihood from K >= 2 repeat cuts of one program.
+
+    The K measured error fields at the points valid in all of them differ by noise only:
+    their K - 1 Helmert contrasts are independent draws of N(0, C) with
+    C = a I + F + c K_tau, F the mean over the parts of the frame's covariance at the
+    points and of ``noise``'s stated path wander, K_tau(i, j) = exp(-|t_i - t_j| / tau) at
+    the times t the cut generated the points. The white variance a, the shared variance c
+    (both >= 0) and tau (on :data:`SHARED_TAUS`) maximise the likelihood; the stated parts
+    are measured (datum points) or stated (the model), so they are not refitted. On the
+    twisted blade's four repeat cuts this found 14.9 um at 0.20 s (the world's force
+    scatter is correlated over 0.2 s) where the truth's spread was 15.4 um RMS at the
+    points. Beyond ``max_points`` common points every how-many-th
+    is used (the likelihood is dense). info: white sigma, log-likelihood gain over c = 0,
+    points and contrasts used."""
+    from scipy.optimize import minimize
+
+    from compensation.diagnose import datum_frame_covariance
+
+    ms = list(measurements)
+    K = len(ms)
+    if K < 2:
+        raise ValueError("shared_noise needs at least 2 repeat cuts")
+    n_all = len(ms[0].labels)
+    if any(len(m.labels) != n_all or m.labels != ms[0].labels for m in ms):
+        raise ValueError("shared_noise needs repeat measurements of one plan (same labels)")
+    common = np.logical_and.reduce([m.valid for m in ms])
+    idx = np.flatnonzero(common)
+    if idx.size > max_points:
+        idx = idx[:: math.ceil(idx.size / max_points)]
+    sel = np.zeros(n_all, bool)
+    sel[idx] = True
+    E = np.array([m.error[sel] for m in ms])
+    F = np.zeros((idx.size, idx.size))
+    T = []
+    for m in ms:
+        mk = replace(m, valid=sel)
+        rows = _rigid_rows(part, mk)
+        cov = datum_frame_covariance(part, m.points, m.T_part_tracker)
+        F += rows @ cov @ rows.T / K
+        t = noise.times(part, mk)
+        T.append(t)
+        P = replace(noise, shared=None).factor(part, mk, t)
+        F += P @ P.T / K
+    t = np.mean(T, axis=0)
+    # Helmert contrasts: orthonormal rows orthogonal to the mean.
+    H = np.linalg.qr(np.column_stack([np.ones(K), np.eye(K)[:, : K - 1]]))[0][:, 1:].T
+    Z = H @ E
+    S = Z.T @ Z  # (n, n), K - 1 draws
+    dt = np.abs(t[:, None] - t[None, :])
+    unit = 1e-3  # mm -> um, for a well-scaled search
+    a0 = float(np.mean(np.diag(S)) / (K - 1))
+
+    def nll(x, kern):
+        a, c = x * unit**2
+        C = a * np.eye(idx.size) + F + c * kern
+        try:
+            L = np.linalg.cholesky(C)
+        except np.linalg.LinAlgError:
+            return 1e300
+        Y = np.linalg.solve(L, Z.T)
+        return float((K - 1) * np.sum(np.log(np.diag(L))) + 0.5 * np.sum(Y**2))
+
+    best = None
+    for tau in SHARED_TAUS:
+        kern = np.exp(-dt / tau)
+        res = minimize(
+            nll,
+            np.array([0.5, 0.5]) * a0 / unit**2,
+            args=(kern,),
+            method="L-BFGS-B",
+            bounds=[(1e-6, None), (0.0, None)],
+        )
+        if best is None or res.fun < best[0]:
+            best = (float(res.fun), float(tau), res.x * unit**2, res)
+    f, tau, (a, c), res = best
+    c0 = minimize(
+        lambda x: nll(np.array([x[0], 0.0]), dt),
+        [a0 / unit**2],
+        method="L-BFGS-B",
+        bounds=[(1e-6, None)],
+    )
+    info = {
+        "white_sigma_mm": math.sqrt(a),
+        "loglik_gain": float(c0.fun - f),
+        "points": int(idx.size),
+        "contrasts": K - 1,
+        "converged": bool(res.success),
+        "message": str(res.message),
+    }
+    return (math.sqrt(c), tau), info
+
+
+def repeat_scale(part: Part, measurements, noise: CutNoise | None = None) -> tuple[float, int]:
     """(scale >= 1, degrees of freedom): how much more the rigid-motion parts of parts cut
     by one program spread than the noise covariance says, tr(R^-1 S) / 6 pooled over the
     repeats (S their sample covariance, R the mean stated one). The frame's error and the
-    probing noise are measured (datum points, decomposition) and the path wander is what
-    the model states; what the cut itself adds (force scatter, thermal) only repeat cuts
-    show. On xiong2020-blade the machining noise was 7.2 um RMS, almost rigid over the
-    15 mm flank, against 5 um of stated wander: the loop took the rest for error left and
-    mirrored it into the next part. Never below 1: the stated terms are measured."""
-    parts = [rigid_part(part, m, wander) for m in measurements]
+    probing noise are measured (datum points, decomposition), the path wander is what
+    the model states and the shared error along the rulings what :func:`shared_noise`
+    found; what else the cut adds only the rigid parts' spread shows. On xiong2020-blade,
+    before the shared error was counted, the machining noise was 7.2 um RMS, almost rigid
+    over the 15 mm flank, against 5 um of stated wander: the loop took the rest for error
+    left and mirrored it into the next part. Never below 1: the stated terms are measured."""
+    parts = [rigid_part(part, m, noise) for m in measurements]
     k = len(parts)
     if k < 2:
         return 1.0, 0
@@ -280,7 +459,7 @@ def rigid_filter(
     m: Measurement,
     field,
     prior: RigidPrior | None,
-    wander=None,
+    noise: CutNoise | None = None,
     gain_error: float = GAIN_ERROR,
     scale: float = 1.0,
 ):
@@ -289,7 +468,7 @@ def rigid_filter(
 
     The field's rigid part r = X^+ f (X the six signatures at the measured points) is the
     part's rigid error plus what does not repeat: the measured frame's error (its
-    covariance from the datum points), the path wander and the white noise. On a small
+    covariance from the datum points), the cut's noise (``noise``) and the white noise. On a small
     part these are nearly rigid (on xiong2020-blade the machining noise is 7 um RMS and
     the frame's error 11 um, both moving the 15 mm flank almost rigidly), and a loop that
     mirrors r whole adds one part's noise to the next: the rigid z stayed near 5 after two
@@ -307,7 +486,7 @@ def rigid_filter(
     ``scale``: the noise covariance's factor from repeat cuts (:func:`repeat_scale`).
     Returns (field less (I - K) r, posterior :class:`RigidPrior`, trace share of K)."""
     ok = m.valid
-    R = rigid_part(part, m, wander, scale)[1]
+    R = rigid_part(part, m, noise, scale)[1]
     r = np.linalg.pinv(_rigid_rows(part, m)) @ np.asarray(field(m.u[ok], m.v[ok]), float)
     if prior is None:
         K, known = np.eye(6), R
@@ -396,8 +575,11 @@ def closed_loop(
 ) -> LoopResult:
     """Run the loop: the nominal cut, then up to ``iterations`` compensated ones; it stops
     early when a compensated cut measures worse than the one before, or when both
-    frame-free tests (:func:`frame_free_tests`) find nothing systematic in it (``floor_runs``
-    below 2 skip the floor, which is then NaN). The systematic
+    frame-free tests (:func:`frame_free_tests`) find nothing systematic in it and
+    ``GAIN_ERROR`` of the last correction (RMS at the points) is below the measurement's
+    random sigma. ``floor_runs`` repeat cuts of the first program give the floor and the
+    cut's noise (:func:`shared_noise`, :func:`repeat_scale`); below 2 they are skipped, the
+    floor is then NaN and the tests take the stated noise only. The systematic
     field that is mirrored has at most ``max_patches`` patches (see
     :data:`COMPENSATION_PATCHES`). ``progress`` (callable taking a message) reports each
     stage. ``program_fn`` (RobotProgram -> RobotProgram) replaces the nominal program
@@ -447,24 +629,30 @@ def closed_loop(
             cut = prediction(program_of(path)).cut
             return lambda u, v: cut.error_at(np.column_stack([u, v]))
 
-    wander = None
     program = build_program(cell, nominal.cl, ik0)
     programs[id(nominal)] = (nominal, program)
     if program_fn is not None:
         say("corrected program")
         program = program_fn(program)
-    if model is not None and model.path_noise is not None:
-        # The wander runs on the cut's clock: the first program's times serve every cut.
-        wander = (prediction(program).execution, model.path_noise)
+    # The cut's noise runs on its clock: the first program's times serve every cut. The
+    # model's execution when there is one (its wander is stated on it), else the rigid arm's.
+    if model is not None:
+        noise = CutNoise(prediction(program).execution, model.path_noise)
+    else:
+        noise = CutNoise(execute(program, part, []))
     rms_machining = rms_frame = np.nan
-    scale, scale_dof = 1.0, 0
+    scale, scale_dof, shared_info = 1.0, 0, {}
     if floor_runs >= 2:
         say("non-repeatable floor")
         cuts = _repeat_cuts(part, cell, world, program, floor_runs, 10_000)
         rms_machining, rms_frame = _floor_of(part, cuts)
-        # The floor's parts are repeat cuts: their measured spread sets the noise scale.
-        scale, scale_dof = repeat_scale(part, [m for _, m in cuts], wander)
-    path, its, prior = nominal, [], None
+        # The floor's parts are repeat cuts: they show the noise shared along the rulings
+        # and, beyond what is stated, the spread of the rigid parts (the noise scale).
+        repeats = [m for _, m in cuts]
+        shared, shared_info = shared_noise(part, repeats, noise)
+        noise = replace(noise, shared=shared)
+        scale, scale_dof = repeat_scale(part, repeats, noise)
+    path, its, prior, applied = nominal, [], None, np.inf
     for k in range(iterations + 1):
         say(f"iteration {k}: cut and probe")
         sim = simulate(part, cell, world, program, seed=world.seed + k)
@@ -483,7 +671,7 @@ def closed_loop(
                 sim.cut.error_at(FEATURE_POINTS),
                 m,
                 (),
-                *frame_free_tests(part, m, wander, scale),
+                *frame_free_tests(part, m, noise, scale),
             )
         )
         if k == iterations:
@@ -493,10 +681,15 @@ def closed_loop(
             say(f"iteration {k}: the measured error rose, the loop stops")
             its[-1] = _with_warnings(its[-1], ("the measured error rose: the loop stops",))
             break
-        if k >= 1 and max(its[-1].moran_z_frame, its[-1].rigid_z) < Z_CRIT:
+        quiet = max(its[-1].moran_z_frame, its[-1].rigid_z) < Z_CRIT
+        if k >= 1 and quiet and GAIN_ERROR * applied < m.decomposition.sigma:
             # Nothing systematic is left to mirror: another cut would only mirror this
             # part's noise into the next (on the blade the third compensation did, and the
-            # frame-out Z went from 0.14 to 3.12).
+            # frame-out Z went from 0.14 to 3.12). But a test that finds nothing cannot rule
+            # out what the last correction's gain error may have left when that is larger
+            # than the noise: after the plain mirror's first correction on the cylinder
+            # section an offset of 20 um was left, against 8.9 um of uncertainty the datum
+            # frame puts into the mean.
             say(f"iteration {k}: no systematic error left, the loop stops")
             its[-1] = _with_warnings(its[-1], ("no systematic error left: the loop stops",))
             break
@@ -504,8 +697,10 @@ def closed_loop(
         ok = m.valid
         region = ((m.u[ok].min(), m.u[ok].max()), (m.v[ok].min(), m.v[ok].max()))
         field, prior, share = rigid_filter(
-            part, m, m.decomposition.field, prior, wander, scale=scale
+            part, m, m.decomposition.field, prior, noise, scale=scale
         )
+        # RMS (mm) of the correction mirrored, at the measured points.
+        applied = float(np.sqrt(np.mean(np.asarray(field(m.u[ok], m.v[ok]), float) ** 2)))
         its[-1] = replace(its[-1], rigid_share=share)
         # Each cut's field moves the envelope of the path that was cut (see compensate_path).
         if response is None:
@@ -532,6 +727,9 @@ def closed_loop(
         "points": n,
         "repeat_scale": scale,
         "repeat_scale_dof": scale_dof,
+        "shared_sigma_mm": float(noise.shared[0]) if noise.shared else None,
+        "shared_corr_time_s": float(noise.shared[1]) if noise.shared else None,
+        **{f"shared_{k}": v for k, v in shared_info.items()},
     }
     return LoopResult(part, tuple(its), floor, parts)
 
@@ -607,7 +805,10 @@ def write_loop(res: LoopResult, out_dir) -> list:
         "part": res.part.name,
         "iterations": rows,
         "floor_mm": res.floor if np.isfinite(res.floor) else None,
-        "floor_parts": {k: (v if np.isfinite(v) else None) for k, v in res.floor_parts.items()},
+        "floor_parts": {
+            k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+            for k, v in res.floor_parts.items()
+        },
         "warnings": {it.index: list(it.warnings) for it in res.iterations if it.warnings},
     }
     from compensation.report import write_loop_report

@@ -128,16 +128,23 @@ def write_loop_report(out_dir: str | Path, res) -> Path:
         f"Non-repeatable floor (mean |e|): {floor}. Truth over the probed region; measured "
         "in the datum frame. Moran Z: the corrected test of the measured errors about their "
         "mean; frame out: the same with the datum frame's six rigid-motion signatures "
-        "projected out; rigid z: the errors' rigid-motion part against what the frame's "
-        "error explains (one-sided; critical value 2.33 for all three).",
+        "projected out; rigid z: the errors' part along a constant and the six signatures "
+        "against what the noise explains (one-sided; critical value 2.33 for all three).",
     ]
     fp = res.floor_parts
+    if fp.get("shared_sigma_mm") is not None:
+        lines.append(
+            f"The cut's noise moves the points it generates at one instant together (a "
+            f"ruling): {fp['shared_sigma_mm'] * 1000:.1f} um with a correlation time of "
+            f"{fp['shared_corr_time_s']:.2f} s, by maximum likelihood from the floor's repeat "
+            "cuts; both frame-free tests and the filter count it as noise."
+        )
     if fp.get("repeat_scale_dof"):
         lines.append(
             f"The noise of the two frame-free tests and of the rigid filter is scaled by "
             f"{fp['repeat_scale']:.2f}: how much more the floor's repeat cuts spread than the "
-            f"frame, the probing and the stated wander say ({fp['repeat_scale_dof']} degrees "
-            "of freedom)."
+            "frame, the probing, the shared noise and the stated wander say "
+            f"({fp['repeat_scale_dof']} degrees of freedom)."
         )
     gains = [f"{it.model_gain:.3f}" for it in its if np.isfinite(it.model_gain)]
     if gains:

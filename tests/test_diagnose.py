@@ -222,6 +222,12 @@ def test_path_factor_matches_the_exponential_kernel():
     # Low rank: its columns do not grow with the points, only with span / tau.
     assert P.shape[1] == path_factor(np.r_[t, t], np.r_[n, n], 0.005, 0.5).shape[1]
     assert path_factor(t, n, 0.0, 0.5).shape == (300, 0)
+    # The scalar process under it: the same kernel without the normals.
+    from compensation.diagnose import time_factor
+
+    F = time_factor(t, 0.2)
+    E = np.exp(-np.abs(t[:, None] - t[None, :]) / 0.2)
+    assert np.linalg.norm(F @ F.T - E) <= 0.03 * np.linalg.norm(E)
 
 
 @pytest.mark.parametrize("rows", [20, 3000])  # the SVD, and the Gram matrix of a tall C

@@ -293,7 +293,7 @@ def test_frame_free_tests_take_the_stated_path_wander_as_noise():
         predict,
         wander_noise,
     )
-    from compensation.loop import frame_free_tests
+    from compensation.loop import CutNoise, frame_free_tests
     from compensation.model import build_effects, load_model
     from compensation.world import simulate
     from metrology.report import measure
@@ -309,8 +309,8 @@ def test_frame_free_tests_take_the_stated_path_wander_as_noise():
     ok = m.valid
     n = part.surface.normals(m.u, m.v)
     x_s = part.surface.evaluate(m.u[ok], m.v[ok])
-    wander = (run, (0.015, 0.5))
-    _, P = wander_noise(part, m, run, wander[1], x_s, n[ok])
+    wander = CutNoise(run, (0.015, 0.5))
+    _, P = wander_noise(part, m, run, wander.path, x_s, n[ok])
     rng = np.random.default_rng(12)
     path = np.zeros(len(n))
     path[ok] = P @ rng.normal(size=P.shape[1])
@@ -506,3 +506,88 @@ def test_repeat_scale_is_the_spread_of_repeat_cuts_against_the_stated_noise():
             assert scale == pytest.approx(c, rel=0.05)
         else:
             assert scale == 1.0
+
+
+@pytest.fixture(scope="module")
+def twisted_measured():
+    """One twisted blade cut in the default world and measured, with the cut's clock."""
+    from compensation.diagnose import nominal_program
+    from compensation.loop import CutNoise
+    from compensation.world import simulate
+    from metrology.report import measure
+    from robotprog.execution import execute
+
+    part = load_part(ROOT / "samples" / "twisted-blade" / "part.toml")
+    cell = load_cell(CELL)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = simulate(part, cell, load_world(WORLD, part))
+        m = measure(part, sim.points, max_patches=4)
+    return part, m, CutNoise(execute(nominal_program(part, cell), part, []))
+
+
+def _noise_draws(part, m, noise, shared, white, k, seed):
+    """k copies of ``m`` whose errors are its own plus known noise: a draw of the frame's
+    error (its covariance from the datum points), white noise of sigma ``white`` mm and an
+    error shared along the rulings, (sigma mm, tau s) ``shared``, drawn from its exact
+    exponential kernel at the times the cut generated the points. Their decomposition's
+    random sigma is that of the noise (white and shared), as a split of such a part gives."""
+    from dataclasses import replace
+
+    from compensation.diagnose import datum_frame_covariance
+    from compensation.loop import _rigid_rows
+
+    ok = m.valid
+    rows = _rigid_rows(part, m)
+    cov = datum_frame_covariance(part, m.points, m.T_part_tracker)
+    t = noise.times(part, m)
+    C = shared[0] ** 2 * np.exp(-np.abs(t[:, None] - t[None, :]) / shared[1])
+    L = np.linalg.cholesky(C + 1e-14 * np.eye(t.size))
+    rng = np.random.default_rng(seed)
+    dec = replace(m.decomposition, sigma=float(np.hypot(white, shared[0])))
+    out = []
+    for _ in range(k):
+        e = m.error.copy()
+        e[ok] += rows @ rng.multivariate_normal(np.zeros(6), cov)
+        e[ok] += rng.normal(0, white, ok.sum()) + L @ rng.standard_normal(t.size)
+        out.append(replace(m, error=e, decomposition=dec))
+    return out
+
+
+def test_shared_noise_recovers_a_known_error_along_the_rulings(twisted_measured):
+    """Known truth: repeat measurements that differ by the frame's error, 8 um of white
+    noise and 15 um shared by the points cut at one instant (0.2 s): maximum likelihood
+    over 8 repeats gives them back; without the shared error it finds next to none."""
+    from compensation.loop import shared_noise
+
+    part, m, noise = twisted_measured
+    draws = _noise_draws(part, m, noise, (0.015, 0.2), 0.008, 8, 5)
+    (s, tau), info = shared_noise(part, draws, noise)
+    assert s == pytest.approx(0.015, rel=0.2)
+    assert 0.1 <= tau <= 0.4
+    assert info["white_sigma_mm"] == pytest.approx(0.008, rel=0.15)
+    assert info["converged"] and info["loglik_gain"] > 20
+    draws = _noise_draws(part, m, noise, (1e-9, 0.2), 0.008, 8, 6)
+    (s0, _), info0 = shared_noise(part, draws, noise)
+    assert s0 < 0.003 and info0["loglik_gain"] < 3
+
+
+def test_frame_free_tests_take_the_shared_error_as_noise(twisted_measured):
+    """Noise alone, with 15 um moving each ruling whole and 20 um of white noise: counted
+    as noise the frame-out Moran Z is a standard normal (mean of 10 draws within 1 of 0);
+    left out, the moved rulings read as a pattern (mean above 2.33)."""
+    from dataclasses import replace
+
+    from compensation.diagnose import white_sigma
+    from compensation.loop import frame_free_tests
+
+    part, m, noise = twisted_measured
+    # The white noise is not taken below the tracker's on the datum faces: inject more.
+    assert white_sigma(m, np.ones((int(m.valid.sum()), 1))) < 0.02
+    flat = replace(m, error=np.where(m.valid, 0.0, m.error))
+    draws = _noise_draws(part, flat, noise, (0.015, 0.2), 0.02, 10, 7)
+    stated = replace(noise, shared=(0.015, 0.2))
+    z_out = [frame_free_tests(part, d, noise)[0] for d in draws]
+    z_in = [frame_free_tests(part, d, stated)[0] for d in draws]
+    assert np.mean(z_out) > 2.33
+    assert abs(np.mean(z_in)) < 1.0
