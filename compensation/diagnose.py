@@ -49,7 +49,10 @@ Steps (units mm, s, rad, N; part frame; errors + = material left):
    (``least_squares``) from several starts on the map's exact nonlinear signature. Ranked by
    BIC = n ln(RSS/n) + k ln n (whitened RSS), reported with the RMS and Moran Z after the
    fit, 95 % intervals simultaneous over each effect's parameters (Bonferroni t quantile,
-   covariance s^2 (J^T J)^-1) and the share of the residual's sum of squares explained.
+   covariance (J^T J / s^2 + Lambda)^-1, Lambda the precision of a uniform prior over
+   each parameter's bounds, so that a direction the plan cannot see keeps that spread) and
+   the share of the residual's sum of squares explained. The model's free parameters are
+   fitted with that prior too, the uniform's mean and variance (:func:`_covariance`).
 7. **Identifiability.** For each pair of fitted candidates, how well each one's subspace
    of signatures reproduces the other's fitted signature (whitened, the model's free
    parameters projected out); when both reach ``CONFUSABLE`` the pair is confusable on this
@@ -575,16 +578,25 @@ def _solve(
     starts=(),
     max_nfev=30,
     const_jac=False,
+    prior_center=None,
 ):
     """Fit y ~ sig(theta) + Xf beta by bounded (whitened) least squares: linear when sig is
     None (Xf alone), else Gauss-Newton from th0 and every start in ``starts``
-    (``const_jac``: jac does not depend on theta, so it is whitened once)."""
+    (``const_jac``: jac does not depend on theta, so it is whitened once).
+    ``prior_center`` (pf,): for the linear fit, beta also carries the weak prior of
+    :func:`_covariance` centred there (the middle of the bounds): a direction the data
+    hardly see stays near it instead of running to a bound."""
     n = y.size
     pf = Xf.shape[1]
     yw = noise.whiten(y)
     Jw0 = None
     if sig is None:
-        if pf:
+        if pf and prior_center is not None:
+            root = np.sqrt(_prior_precision(lo_f, hi_f))
+            A = np.vstack([noise.whiten(Xf), np.diag(root)])
+            res = lsq_linear(A, np.r_[yw, root * prior_center], bounds=(lo_f, hi_f))
+            beta, ok, msg = res.x, bool(res.success), str(res.message)
+        elif pf:
             res = lsq_linear(noise.whiten(Xf), yw, bounds=(lo_f, hi_f))
             beta, ok, msg = res.x, bool(res.success), str(res.message)
         else:
@@ -619,8 +631,33 @@ def _solve(
     k = J.shape[1]
     Jw = -Jw0 if sig is not None and const_jac else noise.whiten(J)
     s2 = rss / max(n - k, 1)
-    cov = s2 * np.linalg.pinv(Jw.T @ Jw) if k else np.zeros((0, 0))
+    cov = _covariance(Jw, s2, *_all_bounds(lo_c, hi_c, lo_f, hi_f, k)) if k else np.zeros((0, 0))
     return _Fit(theta, beta, resid, J, rss, cov, ok, msg)
+
+
+def _all_bounds(lo_c, hi_c, lo_f, hi_f, k):
+    lo = np.r_[np.zeros(0) if lo_c is None else lo_c, lo_f]
+    hi = np.r_[np.zeros(0) if hi_c is None else hi_c, hi_f]
+    return (lo, hi) if lo.size == k else (np.full(k, -np.inf), np.full(k, np.inf))
+
+
+def _covariance(Jw: np.ndarray, s2: float, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(k, k) covariance of k parameters fitted with whitened Jacobian Jw (n, k) and
+    residual variance s2, each with the spread of a uniform prior over its bounds
+    (variance (hi - lo)^2 / 12) as a weak prior. The data decide every direction they
+    determine; a direction they do not (a joint-6 zero offset the plan cannot see) keeps
+    the prior's spread instead of none: the pseudo-inverse gave such a parameter a zero
+    variance and an interval collapsed onto its starting value."""
+    A = Jw.T @ Jw / max(s2, 1e-300) + np.diag(_prior_precision(lo, hi))
+    return np.linalg.pinv(0.5 * (A + A.T))
+
+
+def _prior_precision(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """12 / (hi - lo)^2: the inverse variance of a uniform prior over the bounds (0 where
+    a bound is open)."""
+    width = np.asarray(hi, float) - np.asarray(lo, float)
+    ok = np.isfinite(width) & (width > 0)
+    return np.where(ok, 12.0 / np.where(ok, width, 1.0) ** 2, 0.0)
 
 
 def _moran(resid, weights, X, frame, noise) -> float:
@@ -1167,7 +1204,9 @@ def diagnose(
         cache[hkey] = cmap.samples[cmap.index]
         Xf = _free_columns(cmap, effects, free)
         lo_f, hi_f = _free_bounds(effects, free)
-        base = _solve(r_full, Xf, lo_f, hi_f, noise)
+        # The weak prior: the uniform distribution over the bounds, by its mean and
+        # variance (see _covariance); increments, so its mean is the bounds' middle.
+        base = _solve(r_full, Xf, lo_f, hi_f, noise, prior_center=0.5 * (lo_f + hi_f))
         if best is not None and rss_full > best[0]:
             # Halving did not help: go back to the best iterate and stop there.
             current = model.with_values(best[1])

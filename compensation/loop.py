@@ -306,9 +306,9 @@ def shared_noise(
     are measured (datum points) or stated (the model), so they are not refitted. On the
     twisted blade's four repeat cuts this found 14.9 um at 0.20 s (the world's force
     scatter is correlated over 0.2 s) where the truth's spread was 15.4 um RMS at the
-    points. Beyond ``max_points`` common points every how-many-th
-    is used (the likelihood is dense). info: white sigma, log-likelihood gain over c = 0,
-    points and contrasts used."""
+    points. Beyond ``max_points`` common points an evenly spaced subset is used (the
+    likelihood is dense). info: white sigma, log-likelihood gain over c = 0, points and
+    contrasts used, and whether the search converged (with its message)."""
     from scipy.optimize import minimize
 
     from compensation.diagnose import datum_frame_covariance
@@ -341,11 +341,10 @@ def shared_noise(
     t = np.mean(T, axis=0)
     # Helmert contrasts: orthonormal rows orthogonal to the mean.
     H = np.linalg.qr(np.column_stack([np.ones(K), np.eye(K)[:, : K - 1]]))[0][:, 1:].T
-    Z = H @ E
-    S = Z.T @ Z  # (n, n), K - 1 draws
+    Z = H @ E  # (K - 1, n): K - 1 draws of the noise
     dt = np.abs(t[:, None] - t[None, :])
     unit = 1e-3  # mm -> um, for a well-scaled search
-    a0 = float(np.mean(np.diag(S)) / (K - 1))
+    a0 = float(np.mean(Z**2))
 
     def nll(x, kern):
         a, c = x * unit**2
@@ -370,8 +369,8 @@ def shared_noise(
         if best is None or res.fun < best[0]:
             best = (float(res.fun), float(tau), res.x * unit**2, res)
     f, tau, (a, c), res = best
-    c0 = minimize(
-        lambda x: nll(np.array([x[0], 0.0]), dt),
+    c0 = minimize(  # the same without the shared part, for the likelihood gain
+        lambda x: nll(np.array([x[0], 0.0]), np.zeros_like(dt)),
         [a0 / unit**2],
         method="L-BFGS-B",
         bounds=[(1e-6, None)],

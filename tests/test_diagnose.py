@@ -230,6 +230,32 @@ def test_path_factor_matches_the_exponential_kernel():
     assert np.linalg.norm(F @ F.T - E) <= 0.03 * np.linalg.norm(E)
 
 
+def test_parameter_covariance_keeps_the_prior_spread_where_the_data_see_nothing():
+    """Closed forms: a parameter whose column is zero keeps the variance of a uniform prior
+    over its bounds, (hi - lo)^2 / 12 (the pseudo-inverse gave it none); a well-determined
+    one has 1 / (J^T J / s2 + 12 / (hi - lo)^2), within 1 % of s2 (J^T J)^-1; and the
+    prior-centred fit leaves the blind parameter at the prior's centre and fits the seen
+    one as a ridge would."""
+    from compensation.diagnose import _covariance, _noise, _solve
+
+    rng = np.random.default_rng(21)
+    n = 200
+    J = np.column_stack([rng.standard_normal(n), np.zeros(n)])
+    lo, hi = np.array([-1.0, -0.01]), np.array([1.0, 0.01])
+    cov = _covariance(J, 0.25, lo, hi)
+    assert cov[1, 1] == pytest.approx(0.02**2 / 12, rel=1e-9)
+    assert cov[0, 0] == pytest.approx(1 / (J[:, 0] @ J[:, 0] / 0.25 + 12 / 2.0**2), rel=1e-9)
+    assert cov[0, 0] == pytest.approx(0.25 / (J[:, 0] @ J[:, 0]), rel=0.01)
+    # The fit, white noise of sigma 1 (no frame, no wander): y = 0.3 x0 + noise.
+    noise = _noise(1.0, np.zeros((n, 6)), np.zeros((6, 6)))
+    y = 0.3 * J[:, 0] + rng.normal(0, 0.5, n)
+    fit = _solve(y, J, lo, hi, noise, prior_center=np.array([0.0, 0.004]))
+    assert fit.beta[1] == pytest.approx(0.004, abs=1e-9)
+    # Ridge closed form (whitened by sigma 1; prior precision 12 / 2^2 about 0).
+    x = J[:, 0]
+    assert fit.beta[0] == pytest.approx(x @ y / (x @ x + 3.0), rel=1e-6)
+
+
 @pytest.mark.parametrize("rows", [20, 3000])  # the SVD, and the Gram matrix of a tall C
 def test_low_rank_factor_reproduces_the_covariance(rows):
     from compensation.diagnose import _low_rank
@@ -589,11 +615,13 @@ def test_acceptance_hidden_effect_ranked_first_covered_and_refit_to_the_floor():
         f"{plain_n}/{n}); misranked but reported confusable with the first: {confused_n}"
     )
     assert n >= 30
-    # Measured: 26/30 first, 24/30 covered, 26/30 at the floor (25/30 by the plain RMS); the
+    # Measured: 26/30 first, 25/30 covered, 26/30 at the floor (25/30 by the plain RMS); the
     # issue asks for 90 % of each, not met yet. The misranked are low-magnitude tilts and
     # joint offsets taken for runout or tilt, 3 of the 4 reported as confusable with or not
-    # excluded by the first (29/30 ranked first or so reported). These bounds guard it.
+    # excluded by the first (29/30 ranked first or so reported). The one ranked first and
+    # not covered is a twisted-blade tilt 0.41 mrad off against a half-width of 0.33. These
+    # bounds guard it.
     assert first >= 0.8 * n, rows
-    assert covered >= 0.75 * n, rows
+    assert covered >= 0.8 * n, rows
     assert fixed >= 0.8 * n, rows
     assert first + confused_n >= 0.9 * n, rows
