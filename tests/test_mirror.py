@@ -575,7 +575,8 @@ def test_shared_noise_recovers_a_known_error_along_the_rulings(twisted_measured)
 def test_frame_free_tests_take_the_shared_error_as_noise(twisted_measured):
     """Noise alone, with 15 um moving each ruling whole and 20 um of white noise: counted
     as noise the frame-out Moran Z is a standard normal (mean of 10 draws within 1 of 0);
-    left out, the moved rulings read as a pattern (mean above 2.33)."""
+    left out, the moved rulings read as a pattern (mean above 2.33). An offset is left to
+    the rigid z."""
     from dataclasses import replace
 
     from compensation.diagnose import white_sigma
@@ -591,3 +592,11 @@ def test_frame_free_tests_take_the_shared_error_as_noise(twisted_measured):
     z_in = [frame_free_tests(part, d, stated)[0] for d in draws]
     assert np.mean(z_out) > 2.33
     assert abs(np.mean(z_in)) < 1.0
+    # A uniform offset of 60 um (a size error the last correction left) is no pattern to
+    # the Moran test (the same Z to rounding), but the rigid z, which tests the constant
+    # with the six signatures, finds it in every draw.
+    for d, z in zip(draws[:3], z_in[:3], strict=True):
+        shifted = replace(d, error=d.error + 0.06)
+        z_m, z_r = frame_free_tests(part, shifted, stated)
+        assert z_m == pytest.approx(z, abs=1e-6)
+        assert z_r >= 2.33
