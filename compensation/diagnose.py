@@ -631,14 +631,10 @@ def _solve(
     k = J.shape[1]
     Jw = -Jw0 if sig is not None and const_jac else noise.whiten(J)
     s2 = rss / max(n - k, 1)
-    cov = _covariance(Jw, s2, *_all_bounds(lo_c, hi_c, lo_f, hi_f, k)) if k else np.zeros((0, 0))
+    lo = lo_f if lo_c is None else np.r_[lo_c, lo_f]
+    hi = hi_f if hi_c is None else np.r_[hi_c, hi_f]
+    cov = _covariance(Jw, s2, lo, hi) if k else np.zeros((0, 0))
     return _Fit(theta, beta, resid, J, rss, cov, ok, msg)
-
-
-def _all_bounds(lo_c, hi_c, lo_f, hi_f, k):
-    lo = np.r_[np.zeros(0) if lo_c is None else lo_c, lo_f]
-    hi = np.r_[np.zeros(0) if hi_c is None else hi_c, hi_f]
-    return (lo, hi) if lo.size == k else (np.full(k, -np.inf), np.full(k, np.inf))
 
 
 def _covariance(Jw: np.ndarray, s2: float, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

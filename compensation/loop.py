@@ -634,13 +634,15 @@ def closed_loop(
         say("corrected program")
         program = program_fn(program)
     # The cut's noise runs on its clock: the first program's times serve every cut. The
-    # model's execution when there is one (its wander is stated on it), else the rigid arm's.
+    # model's execution when there is one (its wander is stated on it), else the rigid
+    # arm's, which only the repeat cuts' shared noise needs.
+    noise = None
     if model is not None:
         noise = CutNoise(prediction(program).execution, model.path_noise)
-    else:
+    elif floor_runs >= 2:
         noise = CutNoise(execute(program, part, []))
     rms_machining = rms_frame = np.nan
-    scale, scale_dof, shared_info = 1.0, 0, {}
+    scale, scale_dof, shared, shared_info = 1.0, 0, None, {}
     if floor_runs >= 2:
         say("non-repeatable floor")
         cuts = _repeat_cuts(part, cell, world, program, floor_runs, 10_000)
@@ -726,8 +728,8 @@ def closed_loop(
         "points": n,
         "repeat_scale": scale,
         "repeat_scale_dof": scale_dof,
-        "shared_sigma_mm": float(noise.shared[0]) if noise.shared else None,
-        "shared_corr_time_s": float(noise.shared[1]) if noise.shared else None,
+        "shared_sigma_mm": float(shared[0]) if shared else None,
+        "shared_corr_time_s": float(shared[1]) if shared else None,
         **{f"shared_{k}": v for k, v in shared_info.items()},
     }
     return LoopResult(part, tuple(its), floor, parts)
