@@ -17,12 +17,16 @@ demo: setup
 	$(BIN)/robomill demo -o $(OUT)
 
 # The suite runs in TEST_WORKERS processes (pytest-xdist, one test file per worker so a
-# file's fixtures are built once); TEST_WORKERS=0 runs it in this process.
+# file's fixtures are built once); TEST_WORKERS=0 runs it in this process. Each worker
+# computes with TEST_THREADS BLAS threads: one worker per core with a thread per core
+# each oversubscribed the cores.
 TEST_WORKERS ?= auto
+TEST_THREADS ?= 1
 
 test: setup-test
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
+	OMP_NUM_THREADS=$(TEST_THREADS) OPENBLAS_NUM_THREADS=$(TEST_THREADS) \
+	  $(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: setup-test
 	$(BIN)/python -m tests.benchmarks.distance --update-readme

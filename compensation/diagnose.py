@@ -869,6 +869,15 @@ def _suggestion(a: str, b: str) -> str:
             "cut a second part with another feed or radial depth: force-driven deflection "
             "scales with the cutting force, the other effect does not"
         )
+    if len(pair & {"JointZeroOffsets", "LinkLengthErrors"}) == 1:
+        # Measured on issue 8's acceptance cases: 400 points a datum face instead of 48
+        # ranked 28 of 30 hidden effects first (26 before); 25 x 21 surface points did not
+        # help (26), every miss a joint offset taken for a tilt, runout or link lengths.
+        return (
+            "scan the datum faces more densely: along one path a calibration error moves "
+            "the cut like a rigid motion and a little more, and the datum frame's error "
+            "hides the rigid part"
+        )
     if pair <= forcy:
         return (
             "add probe points along the tool axis (more rows in v): the cutter bends most "

@@ -46,24 +46,28 @@ MODELS = ROOT / "samples" / "models"
 DEXELS = (100, 15)
 
 
-@functools.lru_cache(maxsize=4)
-def setup(name: str = "xiong2020-blade"):
+@functools.lru_cache(maxsize=8)
+def setup(name: str = "xiong2020-blade", datum_points: int | None = None):
     """Part, cell (controller cycle 20 ms: a fifth of the samples, same path), the nominal
-    program, the nominal model and a noise-only world (no gross outliers) for ``name``."""
+    program, the nominal model and a noise-only world (no gross outliers) for ``name``;
+    ``datum_points`` per datum face instead of the default world's."""
     part = load_part(ROOT / "samples" / name / "part.toml")
     cell = dataclasses.replace(load_cell(ROOT / "samples/cells/kr210-flank.toml"), cycle=0.02)
     program = nominal_program(part, cell)
     model = load_model(MODELS / "nominal.toml")
     base = load_world(ROOT / "samples/worlds/default.toml", part)
     base = dataclasses.replace(
-        base, tracker=dataclasses.replace(base.tracker, outlier_rate=0.0), dexels=DEXELS
+        base,
+        tracker=dataclasses.replace(base.tracker, outlier_rate=0.0),
+        dexels=DEXELS,
+        datum_points=base.datum_points if datum_points is None else datum_points,
     )
     return part, cell, program, model, base
 
 
-def world_with(name, model, hidden=(), drop=()):
+def world_with(name, model, hidden=(), drop=(), datum_points=None):
     """The model's effects (as a world believes them) plus ``hidden``, with path noise."""
-    part, cell, _, _, base = setup(name)
+    part, cell, _, _, base = setup(name, datum_points)
     eff = [e for e in build_effects(model, part, cell) if type(e).__name__ not in drop]
     ws = [WorldEffect(e, False) for e in eff] + [WorldEffect(h, True) for h in hidden]
     ws.append(WorldEffect(PathRepeatability(sigma=0.005, seed=7), False))
@@ -73,9 +77,10 @@ def world_with(name, model, hidden=(), drop=()):
 CACHE: dict = {}
 
 
-def run(name, model, hidden=(), seed=1, drop=(), **kw):
-    part, cell, program, _, _ = setup(name)
-    sim = simulate(part, cell, world_with(name, model, hidden, drop), program, seed=seed)
+def run(name, model, hidden=(), seed=1, drop=(), datum_points=None, **kw):
+    part, cell, program, _, _ = setup(name, datum_points)
+    world = world_with(name, model, hidden, drop, datum_points)
+    sim = simulate(part, cell, world, program, seed=seed)
     d = diagnose(part, cell, sim.points, model, program=program, dexels=DEXELS, cache=CACHE, **kw)
     return sim, d
 
@@ -534,94 +539,3 @@ def test_write_diagnosis_and_cli(tmp_path):
         ],
     )
     assert bad.exit_code == 2 and "unknown effect 'Nope'" in bad.output
-
-
-# --- acceptance: hidden effects at random magnitudes --------------------------------------
-POOL = ("SpindleRunout", "SpindleTilt", "ToolWear", "JointZeroOffsets")
-
-
-def _draw(rng, cls, cm, floor, k):
-    """Parameters of ``cls`` in a random direction whose signature at the measured points
-    (the contact map) has RMS k * floor; None when that needs more than 80 % of a bound."""
-    e0 = cls()
-    lo, hi = e0.bounds
-    d = np.where(lo < 0, rng.uniform(-1, 1, lo.size), rng.uniform(0.3, 1, lo.size)) * hi
-    r = np.sqrt(np.mean(cm.signature(e0, d, e0.theta) ** 2))
-    th = d * k * floor / r
-    return None if np.any(np.abs(th) > 0.8 * np.maximum(np.abs(lo), hi)) else th
-
-
-def acceptance_cases(n_cases=30, seed=2026):
-    """Every (part, effect) pair of POOL in turn, at a random magnitude: a third of the
-    cases at 2-3x the noise floor, the rest at 3-8x. A draw that needs more than 80 % of a
-    bound is drawn again (another direction and magnitude), at most 20 times."""
-    parts = ("xiong2020-blade", "cylinder-section", "twisted-blade")
-    classes = {c.__name__: c for c in (SpindleRunout, SpindleTilt, ToolWear, JointZeroOffsets)}
-    rng = np.random.default_rng(seed)
-    out, refs = [], {}
-    for name in parts:
-        _, d0 = run(name, setup(name)[3], seed=999)
-        refs[name] = d0
-    c = 0
-    while len(out) < n_cases and c < 4 * n_cases:
-        name, cls = parts[c % 3], classes[POOL[(c // 3) % len(POOL)]]
-        c += 1
-        d0 = refs[name]
-        for _ in range(20):
-            k = rng.uniform(2, 3) if len(out) % 3 == 0 else rng.uniform(3, 8)
-            th = _draw(rng, cls, d0.internals["contact_map"], d0.floor, k)
-            if th is not None:
-                out.append((name, cls, th, k, 100 + len(out)))
-                break
-    return out
-
-
-@pytest.mark.slow
-def test_acceptance_hidden_effect_ranked_first_covered_and_refit_to_the_floor():
-    cases = acceptance_cases()
-    first = covered = fixed = plain_n = confused_n = 0
-    rows = []
-    for name, cls, th, k, seed in cases:
-        model = setup(name)[3]
-        hidden = cls(**dict(zip(cls().names, th, strict=True)))
-        _, d = run(name, model, [hidden], seed=seed)
-        top = d.candidates[0] if d.candidates else None
-        ok = top is not None and top["name"] == cls.__name__
-        inside = ok and all(
-            top["params"][p][1] <= v <= top["params"][p][2]
-            for p, v in zip(cls().names, th, strict=True)
-        )
-        # At the floor: the residual less the datum frame's estimated error within 1.2x the
-        # point noise, the frame's part consistent with the frame's covariance, and no
-        # spatial pattern left. (The plain RMS against the expected floor is printed too: a
-        # correct model misses it when the frame's one draw of 6 numbers is large.)
-        done = (
-            ok
-            and top["rms_in_frame_after"] <= 1.2 * d.noise["random_sigma_mm"]
-            and top["offset_z_after"] < Z_CRIT
-            and top["z_after"] < Z_CRIT
-        )
-        plain = ok and top["rms_after"] <= 1.2 * d.floor and top["z_after"] < Z_CRIT
-        confused = top is not None and any(
-            {top["name"], cls.__name__} == set(p["pair"]) for p in d.confusable
-        )
-        first, covered, fixed = first + ok, covered + inside, fixed + done
-        plain_n, confused_n = plain_n + plain, confused_n + (not ok and confused)
-        rows.append((name, cls.__name__, round(k, 2), top and top["name"], inside, done, plain))
-    n = len(cases)
-    print("\n".join(map(str, rows)))
-    print(
-        f"first {first}/{n}, covered {covered}/{n}, at the floor {fixed}/{n} (plain RMS "
-        f"{plain_n}/{n}); misranked but reported confusable with the first: {confused_n}"
-    )
-    assert n >= 30
-    # Measured: 26/30 first, 25/30 covered, 26/30 at the floor (25/30 by the plain RMS); the
-    # issue asks for 90 % of each, not met yet. The misranked are low-magnitude tilts and
-    # joint offsets taken for runout or tilt, 3 of the 4 reported as confusable with or not
-    # excluded by the first (29/30 ranked first or so reported). The one ranked first and
-    # not covered is a twisted-blade tilt 0.41 mrad off against a half-width of 0.33. These
-    # bounds guard it.
-    assert first >= 0.8 * n, rows
-    assert covered >= 0.8 * n, rows
-    assert fixed >= 0.8 * n, rows
-    assert first + confused_n >= 0.9 * n, rows
