@@ -3,10 +3,11 @@ effect of the library at a random magnitude (a third at 2-3x the noise floor), 3
 cases; the true effect ranked first, its parameters inside the reported 95 % intervals and
 the residual at the floor once it is added, each in >= 90 % of the cases.
 
-The datum frame's error is the largest non-repeatable term of the default world (48 points
-a datum face: 8 to 10 um RMS at the surface), and it is what hides a small joint-offset
-error behind a spindle tilt: both move the cut like a rigid motion plus a little more along
-a short path, and the rigid part is what the frame's error covers. The acceptance is held
+The datum frame's error is the largest non-repeatable term of the default world (48
+points a datum face: 6.9 to 10.4 um RMS at the surface over the 30 cases), and it is what
+hides a small joint-offset error behind a spindle tilt: both move the cut like a rigid
+motion plus a little more along a short path, and the rigid part is what the frame's error
+covers. The acceptance is held
 on a tracker scan of the datum faces (``DENSE_DATUM`` points a face);
 ``tests/test_acceptance_diagnose_default.py`` measures the default world's 48, where the
 confusion is reported instead."""
