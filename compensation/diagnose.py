@@ -1721,3 +1721,9 @@ def _jsonable(x):
     if isinstance(x, np.bool_):
         return bool(x)
     return x
+
+
+# Public names of the noise model's pieces (the loop's frame-free tests use them).
+moran_z = _moran
+noise_covariance = _noise
+diagnosis_text = _text

@@ -21,7 +21,7 @@ def _shown(path) -> str:
 
 def print_diagnosis(d, refit=None) -> None:
     """The comparison, the failing regions, the ranking and the verdict on the screen."""
-    from compensation.diagnose import _text
+    from compensation.diagnose import diagnosis_text as _text
 
     click.echo(_text(d, refit).rstrip("\n"))
 

@@ -209,7 +209,8 @@ def frame_free_tests(
 
     ``scale`` multiplies the whole noise covariance: the repeat cuts' measured spread
     against it (:func:`repeat_scale`)."""
-    from compensation.diagnose import _moran, _noise
+    from compensation.diagnose import moran_z as _moran
+    from compensation.diagnose import noise_covariance as _noise
 
     rows, sigma, P, cov = _noise_terms(part, m, noise, scale)
     e = m.error[m.valid]

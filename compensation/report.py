@@ -10,7 +10,7 @@ import numpy as np
 from cam import atomic
 from cam.errormap import draw_error_map, png_bytes
 
-__all__ = ["write_loop_report", "write_part_report"]
+__all__ = ["write_compensation", "write_loop_report", "write_part_report"]
 
 
 def _compensation_png(comp) -> bytes:
@@ -168,3 +168,31 @@ def write_loop_report(out_dir: str | Path, res) -> Path:
             f"{100 * (1 - abs(a) / max(abs(b), 1e-12)):.0f} % |"
         )
     return atomic.write_text(Path(out_dir) / "loop.md", "\n".join(lines) + "\n")
+
+
+def write_compensation(
+    out_dir: str | Path,
+    part,
+    m,
+    comp,
+    program,
+    path_ik,
+    source: str,
+    tolerance: float = 0.05,
+) -> list[Path]:
+    """Every file of one compensated measurement in ``out_dir``: the measurement report of
+    ``m`` (tolerance band +-``tolerance`` mm), ``compensated_cl.csv`` of ``comp``, the
+    compensated ``program`` (joints CSV, KRL, RAPID) with its reachability report from
+    ``path_ik``, and ``report.md``; ``source`` names the measured file. Returns the files."""
+    from cam.cl import write_cl
+    from metrology.report import write_measure_report
+    from robotprog.export import program_name, write_program_files
+    from robotprog.report import write_program_report
+
+    out = Path(out_dir)
+    files = write_measure_report(part, m, out, tolerance)
+    files.append(write_cl(out / "compensated_cl.csv", comp.path.cl, {"compensated": source}))
+    files += write_program_files(out, program, program_name(part.name))
+    files += write_program_report(out, program, path_ik)
+    files += write_part_report(out, part, m, comp, source)
+    return files

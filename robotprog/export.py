@@ -21,16 +21,24 @@ from cam.errors import InputFileError
 from robotprog.program import RobotProgram
 
 __all__ = [
+    "PROGRAM_CHUNK",
+    "PROGRAM_FORMATS",
     "JointFile",
+    "program_name",
     "read_joint_csv",
     "read_krl",
     "read_rapid",
     "write_joint_csv",
     "write_krl",
+    "write_program_files",
     "write_rapid",
 ]
 
 CSV_HEADER = "# robomill-joints v1"
+PROGRAM_FORMATS = ("csv", "krl", "rapid")
+# Points per KRL subprogram and per RAPID PROC: controllers load and scan long programs
+# slowly and cap a module's size; 2000 motions stays well inside both.
+PROGRAM_CHUNK = 2000
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,7 +111,7 @@ def _chunks(n: int, chunk: int) -> list[range]:
 
 
 def write_krl(
-    out_dir: str | Path, program: RobotProgram, name: str, chunk: int = 2000
+    out_dir: str | Path, program: RobotProgram, name: str, chunk: int = PROGRAM_CHUNK
 ) -> list[Path]:
     """KUKA KRL: ``NAME.src``/``NAME.dat`` (main: calls the parts in order) and one
     ``NAME_NNN.src``/``.dat`` pair per chunk of at most ``chunk`` E6AXIS points."""
@@ -167,7 +175,11 @@ def read_krl(src: str | Path) -> JointFile:
 
 
 def write_rapid(
-    path: str | Path, program: RobotProgram, name: str, chunk: int = 2000, tool: str = "tool0"
+    path: str | Path,
+    program: RobotProgram,
+    name: str,
+    chunk: int = PROGRAM_CHUNK,
+    tool: str = "tool0",
 ) -> Path:
     """ABB RAPID module: one ``jointtarget`` per sample, ``PROC`` s of at most ``chunk``
     MoveAbsJ each (the first stops fine, the others use z0 and \\T := cycle), and ``main``."""
@@ -210,3 +222,29 @@ def read_rapid(path: str | Path) -> JointFile:
         rows += [targets[t] for t in re.findall(r"MoveAbsJ (jt\d+),", procs[call])]
     q = np.array(rows)
     return JointFile(np.full(len(q), np.nan), q, tuple(f"J{i}" for i in range(1, 7)))
+
+
+def program_name(part_name: str) -> str:
+    """The program's name for a part's name (controllers take no ``-`` in identifiers)."""
+    return part_name.replace("-", "_")
+
+
+def write_program_files(
+    out_dir: str | Path,
+    program: RobotProgram,
+    name: str,
+    formats: tuple[str, ...] = PROGRAM_FORMATS,
+    chunk: int = PROGRAM_CHUNK,
+) -> list[Path]:
+    """Write ``program`` in ``formats`` (of :data:`PROGRAM_FORMATS`) into ``out_dir``:
+    ``joints.csv``, ``krl/NAME*.src|dat`` and ``rapid/NAME.mod``. Returns the files in
+    that order."""
+    out = Path(out_dir)
+    files = []
+    if "csv" in formats:
+        files.append(write_joint_csv(out / "joints.csv", program))
+    if "krl" in formats:
+        files += write_krl(out / "krl", program, name, chunk)
+    if "rapid" in formats:
+        files.append(write_rapid(out / "rapid" / f"{name}.mod", program, name, chunk))
+    return files

@@ -31,6 +31,7 @@ __all__ = [
     "PathIK",
     "ik",
     "pose_metrics",
+    "same_configuration",
     "solve_path",
 ]
 
@@ -321,3 +322,18 @@ def _solve_poses(cell, tips, axes, phi, start, nrm, near_singular) -> PathIK:
             )
         )
     return result
+
+
+def same_configuration(ref_cl, ref_ik: PathIK, cl) -> tuple[np.ndarray, np.ndarray]:
+    """(phi (k,) rad, q0 (n,) rad) for the CL poses ``cl`` (k poses) that keep the arm as it
+    was on the reference path ``ref_cl`` solved as ``ref_ik``: its rotation about the tool
+    axis at the same fraction of the path length, and its first joint angles as the start.
+    A compensated path moves the tool by tenths of a millimetre; cut in another
+    configuration, the robot's repeatable errors would change and the compensation would
+    no longer fit them."""
+
+    def frac(c):
+        return c.s / max(float(c.s[-1]), 1e-12)
+
+    phi = np.interp(frac(cl), frac(ref_cl), np.unwrap(ref_ik.phi))
+    return phi, ref_ik.q[0]

@@ -17,9 +17,19 @@ from scipy.spatial.transform import Rotation
 from cam import se3
 from cam.cl import CutterLocations
 from robotprog.cell import Cell, tool_poses
-from robotprog.ik import PathIK, ik
+from robotprog.ik import PathIK, ik, same_configuration, solve_path
 
-__all__ = ["RobotProgram", "build_program"]
+__all__ = [
+    "RobotProgram",
+    "build_program",
+    "nominal_program",
+    "path_program",
+    "program_like",
+]
+
+# The nominal tool path every program of a part starts from is planned with envelope checks
+# on this (n_u, n_v) grid: the check only reports, a coarse one keeps the planning quick.
+NOMINAL_CHECK_GRID = (40, 8)
 
 
 def _readonly(a) -> np.ndarray:
@@ -191,3 +201,31 @@ def build_program(cell: Cell, cl: CutterLocations, path_ik: PathIK) -> RobotProg
     if bad:
         raise ValueError(f"program samples not reached: {bad[:20]}")
     return RobotProgram(t, q, np.interp(t, cl.t, cl.feed), x, cell, cl)
+
+
+def path_program(cell: Cell, cl: CutterLocations, **ik_options) -> tuple[RobotProgram, PathIK]:
+    """The program of CL path ``cl`` in ``cell`` and the path's IK. ``ik_options`` go to
+    :func:`robotprog.ik.solve_path` (``normals``, ``objective``, ``phi``, ``q0``). Raises
+    :class:`robotprog.ik.IKError` where the cell cannot reach the path, ``ValueError``
+    where a program sample is not reached."""
+    sol = solve_path(cell, cl.tip, cl.axis, **ik_options)
+    return build_program(cell, cl, sol), sol
+
+
+def program_like(
+    cell: Cell, cl: CutterLocations, ref_cl: CutterLocations, ref_ik: PathIK
+) -> tuple[RobotProgram, PathIK]:
+    """The program of ``cl`` (a compensated path) with the arm as it was on the reference
+    path ``ref_cl`` solved as ``ref_ik`` (:func:`robotprog.ik.same_configuration`): the
+    robot's repeatable errors that a compensation mirrors belong to that configuration."""
+    phi, q0 = same_configuration(ref_cl, ref_ik, cl)
+    return path_program(cell, cl, phi=phi, q0=q0)
+
+
+def nominal_program(part, cell: Cell) -> RobotProgram:
+    """The program of ``part``'s nominal tool path in ``cell`` (what a world cuts when no
+    program is given). Raises as :func:`path_program`."""
+    from cam.plan import plan_tool_path  # the tool-path planner (cvxpy) only when asked
+
+    cl = plan_tool_path(part, check_grid=NOMINAL_CHECK_GRID).cl
+    return path_program(cell, cl)[0]
