@@ -19,21 +19,19 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.interpolate import BSpline
 
+from cam.arrays import set_readonly
+
 __all__ = [
     "BSplineCurve",
     "BSplineSurface",
     "basis_matrix",
     "check_knots",
+    "check_tensor_knots",
     "gauss_nodes",
+    "knot_domain",
     "local_basis",
     "rowwise_kron",
 ]
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=float, copy=True)
-    a.setflags(write=False)
-    return a
 
 
 def gauss_nodes(breaks: np.ndarray, per_span: int) -> tuple[np.ndarray, np.ndarray]:
@@ -84,6 +82,31 @@ def check_knots(knots: np.ndarray, degree: int, n_ctrl: int | None = None) -> st
             f"got {t.size}"
         )
     return None
+
+
+def check_tensor_knots(
+    knots_u: np.ndarray, knots_v: np.ndarray, degree_u: int, degree_v: int, shape: tuple[int, ...]
+) -> None:
+    """Raise ValueError naming ``knots_u`` or ``knots_v`` when either is not a clamped knot
+    vector of its degree (:func:`check_knots`) for ``shape[0]`` coefficients along u and
+    ``shape[1]`` along v (a tensor-product net's first two dimensions)."""
+    for name, t, k, n in (
+        ("knots_u", knots_u, degree_u, shape[0]),
+        ("knots_v", knots_v, degree_v, shape[1]),
+    ):
+        problem = check_knots(t, int(k), n)
+        if problem:
+            raise ValueError(f"{name}: {problem}")
+
+
+def knot_domain(
+    knots_u: np.ndarray, knots_v: np.ndarray
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """((u0, u1), (v0, v1)): the parameter domain of a tensor product on clamped knots."""
+    return (
+        (float(knots_u[0]), float(knots_u[-1])),
+        (float(knots_v[0]), float(knots_v[-1])),
+    )
 
 
 def local_basis(
@@ -171,8 +194,7 @@ class BSplineCurve:
             raise ValueError(problem)
         if not np.all(np.isfinite(c)):
             raise ValueError("control points contain NaN or infinity")
-        object.__setattr__(self, "knots", _readonly(self.knots))
-        object.__setattr__(self, "control_points", _readonly(c))
+        set_readonly(self, knots=self.knots, control_points=c)
         object.__setattr__(self, "degree", int(self.degree))
 
     @property
@@ -250,25 +272,14 @@ class BSplineSurface:
         c = np.asarray(self.control_points, dtype=float)
         if c.ndim != 3 or c.shape[2] != 3:
             raise ValueError(f"control points must be an (nu, nv, 3) array, got shape {c.shape}")
-        for name, t, k, n in (
-            ("knots_u", self.knots_u, self.degree_u, c.shape[0]),
-            ("knots_v", self.knots_v, self.degree_v, c.shape[1]),
-        ):
-            problem = check_knots(t, int(k), n)
-            if problem:
-                raise ValueError(f"{name}: {problem}")
+        check_tensor_knots(self.knots_u, self.knots_v, self.degree_u, self.degree_v, c.shape)
         if self.outward not in (1, -1):
             raise ValueError("outward must be +1 or -1")
-        object.__setattr__(self, "knots_u", _readonly(self.knots_u))
-        object.__setattr__(self, "knots_v", _readonly(self.knots_v))
-        object.__setattr__(self, "control_points", _readonly(c))
+        set_readonly(self, knots_u=self.knots_u, knots_v=self.knots_v, control_points=c)
 
     @property
     def domain(self) -> tuple[tuple[float, float], tuple[float, float]]:
-        return (
-            (float(self.knots_u[0]), float(self.knots_u[-1])),
-            (float(self.knots_v[0]), float(self.knots_v[-1])),
-        )
+        return knot_domain(self.knots_u, self.knots_v)
 
     @property
     def n_ctrl(self) -> int:

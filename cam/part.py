@@ -2,7 +2,7 @@
 
 Lengths are in mm (the file must say ``units = "mm"``); every other quantity carries its
 unit in its key (``spindle_speed_rpm``, ``feed_mm_per_min``, ``helix_angle_deg``, ...) and is
-converted to robomill's internal units (mm, s, N, rad) on reading. The README documents the
+converted to robomill's internal units (mm, s, N, rad) on reading. docs/formats.md documents the
 schema; ``samples/*/part.toml`` are complete examples. A bad file raises
 :class:`cam.errors.InputFileError` naming the file, line, field and problem; the file is only
 read.

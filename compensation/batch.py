@@ -80,19 +80,14 @@ def compensate_file(
 ) -> dict:
     """Measure one point file, compensate and write its folder; a summary row (see
     :data:`SUMMARY_COLUMNS`). Bad input gives status "failed" with the reason."""
-    from cam.cl import write_cl
     from cam.errors import InputFileError
     from cam.part import load_part
-    from compensation.loop import COMPENSATION_PATCHES, same_configuration
-    from compensation.mirror import compensate_path
-    from compensation.report import write_part_report
+    from compensation.mirror import COMPENSATION_PATCHES, compensated_program
+    from compensation.report import write_compensation
     from metrology.importers import load_points
-    from metrology.report import measure, write_measure_report
+    from metrology.report import measure
     from robotprog.cell import load_cell
-    from robotprog.export import write_joint_csv, write_krl, write_rapid
-    from robotprog.ik import IKError, solve_path
-    from robotprog.program import build_program
-    from robotprog.report import write_program_report
+    from robotprog.ik import IKError
 
     row = dict.fromkeys(SUMMARY_COLUMNS, "")
     row.update(input=str(points_file), output=str(out_dir))
@@ -115,11 +110,10 @@ def compensate_file(
             ok = m.valid
             region = ((m.u[ok].min(), m.u[ok].max()), (m.v[ok].min(), m.v[ok].max()))
             nominal, nominal_ik = _nominal(part, cell)
-            comp = compensate_path(part, m.decomposition.field, nominal, region=region)
-        # The arm as on the nominal path, where the measured part was cut.
-        phi, q0 = same_configuration(nominal.cl, nominal_ik, comp.path.cl)
-        sol = solve_path(cell, comp.path.cl.tip, comp.path.cl.axis, phi=phi, q0=q0)
-        prog = build_program(cell, comp.path.cl, sol)
+            # The arm as on the nominal path, where the measured part was cut.
+            comp, prog, sol = compensated_program(
+                part, cell, m.decomposition.field, nominal, nominal_ik, region=region
+            )
     except (InputFileError, IKError, ValueError) as exc:
         msg = str(exc).replace("\n", " ")
         row.update(
@@ -129,14 +123,7 @@ def compensate_file(
     except Exception as exc:  # one input must not stop the batch; say what happened
         row.update(status="failed", reason=f"{points_file}: {type(exc).__name__}: {exc}")
         return row
-    name = part.name.replace("-", "_")
-    write_measure_report(part, m, out_dir)
-    write_cl(out_dir / "compensated_cl.csv", comp.path.cl, {"compensated": points_file.name})
-    write_joint_csv(out_dir / "joints.csv", prog)
-    write_krl(out_dir / "krl", prog, name, 2000)
-    write_rapid(out_dir / "rapid" / f"{name}.mod", prog, name, 2000)
-    write_program_report(out_dir, prog, sol)
-    write_part_report(out_dir, part, m, comp, points_file.name)
+    write_compensation(out_dir, part, m, comp, prog, sol, points_file.name)
     s, last = comp.summary(), m.decomposition.history[-1]
     e = m.error[m.valid]
     row.update(
@@ -165,10 +152,13 @@ def _nominal(part, cell):
     """The nominal path of a part and its IK in the cell, once per worker process."""
     from cam.plan import plan_tool_path
     from robotprog.ik import solve_path
+    from robotprog.program import NOMINAL_CHECK_GRID
 
     key = (part.name, cell.name)
     if key not in _NOMINAL:
-        tp = plan_tool_path(part, check_grid=(40, 8))
+        # The IK only: the compensated program is solved in its configuration, the
+        # nominal program itself is never needed here.
+        tp = plan_tool_path(part, check_grid=NOMINAL_CHECK_GRID)
         _NOMINAL[key] = tp, solve_path(cell, tp.cl.tip, tp.cl.axis)
     return _NOMINAL[key]
 

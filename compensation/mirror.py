@@ -1,12 +1,12 @@
 """Mirror compensation (the flank-milling paper's loop, its section 8).
 
-The systematic error field e_s(u, v) of a measured part says where the surface came out:
-p_hat = S(u, v) + e_s n. Mirrored about the design surface it gives the surface to aim
-for, p_m = p_hat - 2 d(p_hat, S) n = S(u, v) - e_s n (the foot point of p_hat is (u, v)
-itself while |e_s| is below the curvature radius). The tool-axis surface is fitted to
-these mirror points with the same minimax solver as the nominal path, and the program
-stage turns it into a robot program. Only the systematic field is mirrored, never the
-random residuals. Units mm, part frame.
+The systematic error field e_s(u, v) (mm, + undercut) of a measured part says where the
+surface came out: p_hat = S(u, v) + e_s n. Mirrored about the design surface it gives the
+surface to aim for, p_m = S(u, v) - e_s n. The tool-axis surface is fitted to these mirror
+points with the same minimax solver as the nominal path (:func:`compensate_path`), and
+:func:`compensated_program` turns it into a robot program in the measured part's arm
+configuration. Only the systematic field is mirrored, never the random residuals. Units
+mm, part frame. The method and the experiments behind it: docs/methods/compensation.md.
 """
 
 from __future__ import annotations
@@ -21,8 +21,12 @@ from cam.envelope import interpolate_poses, swept_distance
 from cam.part import Part
 from cam.plan import ToolPath, plan_tool_path
 from cam.toolpath import ToolPathWarning
+from robotprog.cell import Cell
+from robotprog.ik import PathIK
+from robotprog.program import RobotProgram, program_like
 
 __all__ = [
+    "COMPENSATION_PATCHES",
     "FIT_WARN",
     "PAPER_RADIAL_DEPTH",
     "CompensatedPath",
@@ -31,6 +35,7 @@ __all__ = [
     "along_rulings",
     "compensate_path",
     "compensate_with_response",
+    "compensated_program",
     "envelope_offset",
     "mirror_points",
     "response_gain",
@@ -39,6 +44,9 @@ __all__ = [
 PAPER_RADIAL_DEPTH = (0.0, 0.5)
 # mm: the compensation cuts of the paper (its Table 1)
 FIT_WARN = 0.05  # mm: a compensated fit this far from a target is reported
+# The compensation mirrors at most a 2 x 2-patch field: from the 175 probed points of the
+# samples' plan a finer one mostly fits what does not repeat (docs/methods/compensation.md).
+COMPENSATION_PATCHES = 4
 
 Field = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -110,10 +118,7 @@ def along_rulings(field: Field, u: np.ndarray, v: np.ndarray, span, samples: int
     """(k,) mm: the straight-line part along the rulings of ``field`` at (u, v) (k,): per u,
     the least-squares line in v through the field at ``samples`` points of ``span``
     (v0, v1), evaluated at v (continued as a line beyond the span). A straight flank cutter
-    moves its contact with a ruling by an offset and a tilt, nothing more: the rest of a
-    measured field (on the twisted blade 9.9 um RMS and 47 um at most of field / gain, part
-    of it the noise that 5 coefficients in v fit to 7 rows of points) no fit can follow, and
-    the minimax fit that tried stood still 30 um from its targets over the whole grid."""
+    moves its contact with a ruling by an offset and a tilt, nothing more."""
     u, v = np.asarray(u, float), np.asarray(v, float)
     vs = np.linspace(span[0], span[1], samples)
     F = np.asarray(field(np.repeat(u, samples), np.tile(vs, u.size)), float).reshape(-1, samples)
@@ -134,14 +139,10 @@ def compensate_path(
     fit_tol: float = 1e-3,
 ) -> CompensatedPath:
     """Move the envelope of ``previous`` (the path that was cut and measured; default the
-    nominal path, planned here) by -``field`` (that cut's systematic error) on a ``grid``
-    of the design surface: 40 x 10, twice the paper's 20 x 10 along the cut. Each
-    compensation starts from the last fit, and between 20 target columns its envelope
-    rippled by +-20 um and on the cylinder section grew a bump of 0.35 mm at the second
-    compensation; the third folded the axis curves' ends and cut 2.9 mm deep between the
-    targets. With 40 columns the envelope stays smooth. ``fit_tol`` (mm) stops the minimax
-    fit once every target is that close: 1 um, far below what the measured field is known
-    to (the nominal path's fit goes to 0.1 um). ``region`` ((u0, u1), (v0, v1)) is where
+    nominal path, planned here) by -``field`` (that cut's systematic error, callable on
+    (u, v), mm) on a ``grid`` of the design surface (40 x 10, twice the paper's 20 x 10
+    along the cut). ``fit_tol`` (mm) stops the minimax fit once every target is that close.
+    ``region`` ((u0, u1), (v0, v1)) is where
     the field was measured (default: the whole domain); beyond it the field is held at
     its value on the region's edge along the cut rather than extrapolated. Along each
     ruling only the field's straight-line part is mirrored (:func:`along_rulings`), the
@@ -149,11 +150,9 @@ def compensate_path(
 
     The targets are the envelope points of ``previous`` moved by the mirrored field,
     S + (c - e_s) n with c the envelope's offset from S; the minimax fit starts from the
-    axis surface of ``previous`` and keeps its entry and exit. What the envelope could not
-    reach on the last path is then already in the measured field, so a second
-    compensation corrects the first one's fit error instead of adding its own (a fit of
-    S - (e_1 + e_2) n from scratch leaves the difference of two fit errors, tens of
-    micrometres on xiong2020-blade). Warns (:class:`CompensationWarning`) when the
+    axis surface of ``previous`` and keeps its entry and exit, so a second compensation
+    corrects the first one's fit error instead of adding its own. Warns
+    (:class:`CompensationWarning`) when the
     compensated radial depth leaves ``depth_range`` (the paper's 0 to 0.5 mm) or the fit
     does not converge."""
     (du0, du1), (dv0, dv1) = part.surface.domain
@@ -266,9 +265,8 @@ def response_gain(
     cut of ``path``; ``measured`` the measured error of the cut of ``previous``.
 
     The model does not know the robot's errors, so on ``previous`` it engages the blank
-    elsewhere than the real cut did (on xiong2020-blade the real cut took 0.69 mm where
-    the plan says 0.3), and about a compensated path it may even cut air. So it is asked
-    about a path that puts its own cut where the measured one came out: ``previous``
+    elsewhere than the real cut did, and about a compensated path it may even cut air. So
+    it is asked about a path that puts its own cut where the measured one came out: ``previous``
     moved by the measured error less the model's, e - M(previous). There the model's cut
     takes the real radial depth. Then that path is moved ``probe`` mm deeper everywhere,
     and the median over a ``grid`` over ``region`` of (change of the model's error) /
@@ -310,8 +308,7 @@ def compensate_with_response(
     """Mirror ``field`` (the measured systematic error of the cut of ``previous``) divided
     by the model's gain (:func:`response_gain`): the plain mirror assumes the error stays
     where it was when the envelope moves, but cutting deeper raises the force and the
-    deflection. On twisted-blade only 58 % of the first compensation's envelope change
-    came back as a change of the error. The measurement gives the error, the model only
+    deflection. The measurement gives the error, the model only
     how the cut answers a change. ``kw`` go to :func:`compensate_path`."""
     g = response_gain(part, previous, response, field, region=region)
 
@@ -325,3 +322,25 @@ def compensate_with_response(
     # The error after the recut: what was measured plus the gain times the envelope's change.
     predicted = np.where(np.isfinite(comp.predicted), e_s + g * (chk.error - prev.error), np.nan)
     return ModelCompensation(replace(comp, predicted=predicted), g)
+
+
+def compensated_program(
+    part: Part,
+    cell: Cell,
+    field: Field,
+    nominal: ToolPath,
+    nominal_ik: PathIK,
+    *,
+    region: tuple[tuple[float, float], tuple[float, float]] | None = None,
+    previous: ToolPath | None = None,
+) -> tuple[CompensatedPath, RobotProgram, PathIK]:
+    """(compensated path, its program, its IK): ``field`` (the measured systematic error,
+    callable on (u, v), mm) mirrored on ``previous``, the path that was cut (default
+    ``nominal``), over ``region`` (:func:`compensate_path`), and the compensated path's
+    program with the arm as on ``nominal`` solved as ``nominal_ik``
+    (:func:`robotprog.program.program_like`): the configuration the measured part was cut
+    in. Raises :class:`robotprog.ik.IKError` or ``ValueError`` as the IK and the program
+    do."""
+    comp = compensate_path(part, field, nominal if previous is None else previous, region=region)
+    program, path_ik = program_like(cell, comp.path.cl, nominal.cl, nominal_ik)
+    return comp, program, path_ik

@@ -25,15 +25,14 @@ file's 1/K; a ``"fit"`` parameter starts from those values (else from the parame
 default). Material scatter and seeds are noise, not model, so a model refuses them. A
 ``PathRepeatability`` entry (``sigma`` mm per axis, optional ``corr_time`` s, both numbers)
 states the robot's path-to-path wander as the user knows it (a repeat test of the path, ISO
-9283): it is not predicted, it enters the diagnosis's noise covariance. Points cut at
-nearly the same instant share the tool's wander, so without it a Moran test reads the
-wander as a spatial pattern (the mean Z of a correct model on the cylinder section moved
-from -0.35 to +0.66 with 5 um of wander).
+9283): it is not predicted, it enters the diagnosis's noise covariance
+(:func:`compensation.diagnose.path_factor`).
 
 User effects: a Python file named in ``[plugins] paths`` (every ``Effect`` subclass it
 defines is registered under its class name), or a package declaring entry points in the
 group ``robomill.effects`` (each naming an ``Effect`` subclass). They then appear as
-candidates of a diagnosis like the library's.
+candidates of a diagnosis like the library's. Why the model is as it is:
+``docs/methods/model.md``.
 """
 
 from __future__ import annotations

@@ -106,7 +106,7 @@ def write_part_report(out_dir: str | Path, part, m, comp, source: str) -> list[P
 def write_loop_report(out_dir: str | Path, res) -> Path:
     """``loop.md`` beside the loop's ``loop.png``: the per-iteration table, the floor and
     the paper's 15 feature points (first and last cut)."""
-    from compensation.loop import FEATURE_POINTS
+    from compensation.sim.loop import FEATURE_POINTS
 
     its = res.iterations
     lines = [

@@ -57,7 +57,8 @@ from typing import Literal
 import numpy as np
 import scipy.sparse as sp
 
-from cam.bspline import basis_matrix, check_knots, rowwise_kron
+from cam.arrays import set_readonly
+from cam.bspline import basis_matrix, check_tensor_knots, knot_domain, rowwise_kron
 from metrology.moran import (
     RCOND,
     MoranResult,
@@ -83,12 +84,6 @@ __all__ = [
 DEGREE = 3  # bicubic
 Z_CRIT = 2.33  # the paper's |Z| threshold (one-sided normal quantile at alpha = 0.01)
 _ORDER = DEGREE + 1
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=float, copy=True)
-    a.setflags(write=False)
-    return a
 
 
 def uniform_knots(
@@ -130,25 +125,14 @@ class ErrorField:
         c = np.asarray(self.coefficients, dtype=float)
         if c.ndim != 2:
             raise ValueError(f"coefficients must be an (m + 4, n + 4) grid, got {c.shape}")
-        for name, t, count in (
-            ("knots_u", self.knots_u, c.shape[0]),
-            ("knots_v", self.knots_v, c.shape[1]),
-        ):
-            problem = check_knots(t, DEGREE, count)
-            if problem:
-                raise ValueError(f"{name}: {problem}")
+        check_tensor_knots(self.knots_u, self.knots_v, DEGREE, DEGREE, c.shape)
         if not np.all(np.isfinite(c)):
             raise ValueError("coefficients contain NaN or infinity")
-        object.__setattr__(self, "knots_u", _readonly(self.knots_u))
-        object.__setattr__(self, "knots_v", _readonly(self.knots_v))
-        object.__setattr__(self, "coefficients", _readonly(c))
+        set_readonly(self, knots_u=self.knots_u, knots_v=self.knots_v, coefficients=c)
 
     @property
     def domain(self) -> tuple[tuple[float, float], tuple[float, float]]:
-        return (
-            (float(self.knots_u[0]), float(self.knots_u[-1])),
-            (float(self.knots_v[0]), float(self.knots_v[-1])),
-        )
+        return knot_domain(self.knots_u, self.knots_v)
 
     @property
     def interior_knots(self) -> tuple[int, int]:

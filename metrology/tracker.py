@@ -24,10 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from cam import se3
+from cam.stats import CHI3_95
 
 __all__ = ["CHI3_95", "ProbeResult", "Tracker", "sampling_grid"]
-
-CHI3_95 = 2.7955  # 95 % quantile of the chi distribution with 3 degrees of freedom
 
 
 @dataclass(frozen=True, eq=False)

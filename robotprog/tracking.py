@@ -28,7 +28,8 @@ tracker period dt_j after the previous one:
   leaves omega x (p_tcp - p_reflector) at the tip, which this loop cannot see.
 
 Units: mm, rad, s; poses in the robot's base frame; the tracker's placement is known to the
-controller (its registration to the base, the paper's T_T_W, is taken as exact).
+controller (its registration to the base, the paper's T_T_W, is taken as exact). The
+reasoning: ``docs/methods/tracking.md``.
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
 from cam import se3
-from metrology.tracker import CHI3_95
+from cam.arrays import readonly
+from cam.stats import CHI3_95
 from robotprog.dynamics import CycleSignals
 from robotprog.ik import ik
 
@@ -60,12 +62,6 @@ MODES = ("3dof", "6dof")
 DEFAULT_RATE_HZ = {"6dof": 100.0, "3dof": 1000.0}
 DEFAULT_GAIN = 4.0  # K_INT, 1/s: within the paper's 1 to 6 1/s
 AXES = ("x", "y", "z", "rx", "ry", "rz")
-
-
-def _readonly(a) -> np.ndarray:
-    a = np.array(a, dtype=float)
-    a.setflags(write=False)
-    return a
 
 
 def _offset_frame(distance: float) -> np.ndarray:
@@ -104,7 +100,7 @@ class PoseTracker:
             raise ValueError(f"tracker rate must be positive, got {rate} Hz")
         object.__setattr__(self, "rate_hz", rate)
         for name in ("T_base_tracker", "T_tcp_target"):
-            T = _readonly(getattr(self, name))
+            T = readonly(getattr(self, name))
             if T.shape != (4, 4):
                 raise ValueError(f"{name} must be a 4 x 4 transform")
             object.__setattr__(self, name, T)
@@ -286,12 +282,12 @@ class TrackerCorrection:
         n = self.robot.model.nv
         s = self._samples
         return CorrectionLog(
-            _readonly([c[0] for c in self._calls]),
-            _readonly(np.array([c[1] for c in self._calls]).reshape(-1, n)),
-            _readonly([x[0] for x in s]),
-            _readonly([x[1] for x in s]),
-            _readonly(np.array([x[2] for x in s]).reshape(-1, 4, 4)),
-            _readonly(np.array([x[3] for x in s]).reshape(-1, 3)),
+            readonly([c[0] for c in self._calls]),
+            readonly(np.array([c[1] for c in self._calls]).reshape(-1, n)),
+            readonly([x[0] for x in s]),
+            readonly([x[1] for x in s]),
+            readonly(np.array([x[2] for x in s]).reshape(-1, 4, 4)),
+            readonly(np.array([x[3] for x in s]).reshape(-1, 3)),
         )
 
 

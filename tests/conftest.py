@@ -1,7 +1,12 @@
-"""Shared fixtures: every part in samples/ is checked by the end-to-end tests."""
+"""Shared fixtures: every part in samples/ is checked by the end-to-end tests, and the
+default world's cut of each sample part is simulated once per test run."""
 
 from __future__ import annotations
 
+import fcntl
+import functools
+import os
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +15,8 @@ from hypothesis import settings
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE_PARTS = sorted((ROOT / "samples").glob("*/part.toml"))
+CELL = ROOT / "samples" / "cells" / "kr210-flank.toml"
+WORLD = ROOT / "samples" / "worlds" / "default.toml"
 
 # Reproducible property tests: the same examples on every run and machine.
 settings.register_profile("robomill", derandomize=True, deadline=None, max_examples=60)
@@ -31,3 +38,133 @@ def sample_part(sample_part_path):
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20261214)
+
+
+def _simulate_default(name: str):
+    """samples/<name>'s part cut in the kr210-flank cell under the default world (its own
+    seed, the nominal program) and probed: what ``simulate(part, load_cell(CELL),
+    load_world(WORLD, part))`` returns."""
+    from cam.part import load_part
+    from compensation.sim import load_world, simulate
+    from robotprog.cell import load_cell
+
+    part = load_part(ROOT / "samples" / name / "part.toml")
+    return simulate(part, load_cell(CELL), load_world(WORLD, part))
+
+
+@pytest.fixture(scope="session")
+def default_cut(tmp_path_factory):
+    """``default_cut(name) -> Simulation``: the default world's cut of the sample part
+    ``name`` (e.g. "xiong2020-blade"), computed once per test run and shared read-only.
+
+    Under xdist the workers are separate processes: the first to ask computes the cut and
+    pickles it beside the workers' temporary folders, under a file lock; the others load
+    it. Each process keeps what it loaded, so tests must not modify the arrays (use
+    ``sim.part``, the part the cut was made of, where the part's identity matters)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:  # one process: no worker to share with
+        return functools.cache(_simulate_default)
+    folder = tmp_path_factory.getbasetemp().parent  # shared by this run's workers only
+
+    @functools.cache
+    def cut(name: str):
+        path = folder / f"default-cut-{name}.pickle"
+        with open(folder / f"default-cut-{name}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            if path.exists():
+                return pickle.loads(path.read_bytes())
+            sim = _simulate_default(name)
+            tmp = path.with_suffix(".part")
+            tmp.write_bytes(pickle.dumps(sim))
+            tmp.replace(path)
+            return sim
+
+    return cut
+
+
+# Seconds each of the longest test files took in one process on an idle core (one BLAS
+# thread, December 2026). xdist hands out whole files in this order, longest first, so the
+# longest does not start last (make passes --no-loadscope-reorder: xdist's own order is by
+# test count). Files not listed follow in collection order.
+FILE_SECONDS = {
+    "test_acceptance_loop.py": 237,
+    "test_browser.py": 150,
+    "test_mirror.py": 140,
+    "test_acceptance_diagnose.py": 112,
+    "test_ilc_run.py": 94,
+    "test_cli.py": 74,
+    "test_acceptance_diagnose_default.py": 57,
+    "test_diagnose.py": 44,
+    "test_batch.py": 38,
+    "test_web.py": 36,
+    "test_dynamics.py": 33,
+    "test_measure_report.py": 24,
+    "test_alignment.py": 28,
+    "test_ik.py": 26,
+    "test_distance.py": 25,
+    "test_world.py": 22,
+    "test_program.py": 20,
+    "test_tracking.py": 19,
+    "test_cutsim.py": 16,
+    "test_toolpath.py": 14,
+    "test_surface.py": 12,
+}
+
+# Tests of more than about 5 s with the fixtures only they use (all their parameters,
+# measured as above) in files that do not mark them themselves: slow, so that make check
+# (-m "not slow") stays a fast inner loop; make test runs them all.
+SLOW_TESTS = {
+    "test_cli.py": {"test_demo_runs_on_the_bundled_sample"},
+    "test_mirror.py": {
+        "test_repeat_scale_is_the_spread_of_repeat_cuts_against_the_stated_noise",
+        "test_model_gain_is_recovered_and_divides_the_mirror",
+        "test_loop_cuts_the_program_that_program_fn_returns",
+        "test_shared_noise_recovers_a_known_error_along_the_rulings",
+        "test_frame_free_tests_take_the_shared_error_as_noise",
+    },
+    "test_distance.py": {"test_distance_matches_brute_force_within_1e6_mm"},
+    "test_ilc_run.py": {
+        "test_armside_ilc_removes_85_percent_of_the_error_within_3_iterations",
+        "test_norm_optimal_converges_with_q_above_the_first_elastic_mode",
+        "test_force_ilc_halves_the_dynamic_error_and_leaves_the_offset",
+        "test_armside_corrected_program_cuts_a_better_surface",
+        "test_divergence_stops_and_keeps_the_best_program",
+        "test_files",
+    },
+    "test_world.py": {
+        "test_same_seed_same_files_other_seed_other_noise_only",
+        "test_simulated_measurement_files",
+    },
+    "test_ik.py": {
+        "test_flank_paths_of_every_sample_part_are_solved_exactly",
+        "test_unreachable_part_names_the_cl_indices",
+    },
+    "test_alignment.py": {
+        "test_reported_covariance_is_calibrated",
+        "test_one_gross_outlier_on_a_datum_face_is_rejected_not_masked",
+    },
+    "test_measure_report.py": {
+        "test_dense_scan_rejects_every_gross_outlier",
+        "test_moran_weights_over_foot_points_keep_white_noise_white",
+    },
+    "test_surface.py": {"test_tessellated_area_approaches_integrated_area"},
+    "test_program.py": {
+        "test_program_cli_on_every_sample_part",
+        "test_program_cli_names_unreachable_poses",
+    },
+    "test_diagnose.py": {
+        "test_write_diagnosis_and_cli",
+        "test_contact_map_matches_full_simulation",
+    },
+    "test_toolpath.py": {"test_toolpath_cli_writes_every_file"},
+    "test_readme.py": {"test_readme_python_blocks_run"},
+    "test_cutsim.py": {"test_window_search_equals_the_exact_cut"},
+}
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects by marker
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = getattr(item, "originalname", item.name)
+        if name in SLOW_TESTS.get(item.path.name, ()):
+            item.add_marker(pytest.mark.slow)
+    items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))  # stable: files stay whole

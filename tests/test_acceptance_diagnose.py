@@ -74,9 +74,9 @@ def score(cases, datum_points=None) -> dict:
         hidden = cls(**dict(zip(cls().names, th, strict=True)))
         _, d = run(name, model, [hidden], seed=seed, datum_points=datum_points)
         top = d.candidates[0] if d.candidates else None
-        ok = top is not None and top["name"] == cls.__name__
+        ok = top is not None and top.name == cls.__name__
         inside = ok and all(
-            top["params"][p][1] <= v <= top["params"][p][2]
+            top.params[p][1] <= v <= top.params[p][2]
             for p, v in zip(cls().names, th, strict=True)
         )
         # At the floor: the residual less the datum frame's estimated error within 1.2x the
@@ -85,18 +85,18 @@ def score(cases, datum_points=None) -> dict:
         # correct model misses it when the frame's one draw of 6 numbers is large.)
         done = (
             ok
-            and top["rms_in_frame_after"] <= 1.2 * d.noise["random_sigma_mm"]
-            and top["offset_z_after"] < Z_CRIT
-            and top["z_after"] < Z_CRIT
+            and top.rms_in_frame_after <= 1.2 * d.noise["random_sigma_mm"]
+            and top.offset_z_after < Z_CRIT
+            and top.z_after < Z_CRIT
         )
-        plain = ok and top["rms_after"] <= 1.2 * d.floor and top["z_after"] < Z_CRIT
-        pair = [p for p in d.confusable if top and {top["name"], cls.__name__} == set(p["pair"])]
+        plain = ok and top.rms_after <= 1.2 * d.floor and top.z_after < Z_CRIT
+        pair = [p for p in d.confusable if top and {top.name, cls.__name__} == set(p["pair"])]
         confused = bool(pair)
         if not ok and pair:
-            hints.append((cls.__name__, top["name"], pair[0]["suggestion"]))
+            hints.append((cls.__name__, top.name, pair[0]["suggestion"]))
         for key, hit in zip(n, (ok, inside, done, plain, not ok and confused), strict=True):
             n[key] += bool(hit)
-        rows.append((name, cls.__name__, round(k, 2), top and top["name"], inside, done, plain))
+        rows.append((name, cls.__name__, round(k, 2), top and top.name, inside, done, plain))
     print("\n".join(map(str, rows)))
     total = len(cases)
     print(
@@ -134,7 +134,7 @@ def test_tilt_intervals_are_calibrated_over_seeds():
         q = float(student_t.ppf(1 - 0.025 / 2, d.uv.shape[0] - 2))
         ok = True
         for p, v in truth.items():
-            val, lo, hi = top["params"][p]
+            val, lo, hi = top.params[p]
             z.append((val - v) / ((hi - lo) / (2 * q)))
             ok &= lo <= v <= hi
         inside += ok

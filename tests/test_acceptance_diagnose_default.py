@@ -1,7 +1,7 @@
 """The diagnosis's acceptance cases on the default world's datum scan (48 points a datum
 face), where the datum frame's error hides small joint offsets behind a spindle tilt: the
-figures the README reports, and the confusion reported rather than a wrong effect named
-without a word (see tests/test_acceptance_diagnose.py)."""
+figures docs/methods/diagnosis.md reports, and the confusion reported rather than a wrong
+effect named without a word (see tests/test_acceptance_diagnose.py)."""
 
 from __future__ import annotations
 

@@ -7,9 +7,8 @@ import warnings
 import pytest
 
 from compensation.diagnose import Z_CRIT
-from compensation.loop import closed_loop
 from compensation.model import load_model
-from compensation.world import load_world
+from compensation.sim import closed_loop, load_world
 from robotprog.cell import load_cell
 from tests.conftest import ROOT
 

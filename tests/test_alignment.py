@@ -20,7 +20,6 @@ from cam.part import load_part
 from metrology.align import (
     DOF_NAMES,
     Status,
-    _side_jacobian,
     align,
     coarse_align_datums,
     coarse_align_references,
@@ -32,6 +31,7 @@ from metrology.align import (
     robust_sigma,
     surface_residuals,
 )
+from metrology.align.fine import _side_jacobian
 from metrology.importers import load_points
 from metrology.points import PointSet, write_points
 from metrology.tracker import Tracker, sampling_grid
@@ -228,7 +228,7 @@ def test_one_gross_outlier_on_a_datum_face_is_rejected_not_masked():
     from scipy.stats import norm
     from scipy.stats import t as student_t
 
-    from metrology.align import _deleted_t, _least_median_residuals
+    from metrology.align.coarse import _deleted_t, _least_median_residuals
 
     t_max = student_t.isf(norm.sf(4.0), 12 - 4)  # what coarse_align_datums uses at 4 sigma
     rng = np.random.default_rng(17)
@@ -253,7 +253,7 @@ def test_one_gross_outlier_on_a_datum_face_is_rejected_not_masked():
     from pathlib import Path
 
     from cam.part import load_part
-    from compensation.world import load_world, simulate
+    from compensation.sim import load_world, simulate
     from robotprog.cell import load_cell
 
     root = Path(__file__).resolve().parents[1] / "samples"

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -60,12 +61,49 @@ if CHROMIUM is None:
     raise RuntimeError("chromium is missing although running as root: run tools/setup.sh --browser")
 
 
-def _wait(cond, timeout: float, what: str) -> None:
-    deadline = time.time() + timeout
+# Every wait follows the page's (or the server's) state; this ceiling only guards against a
+# hang: on a loaded machine a refit or the sample's simulation takes minutes, not seconds.
+HANG_S = 600.0
+HANG_MS = HANG_S * 1000
+
+
+def _wait(cond, what: str) -> None:
+    """Poll the server-side ``cond`` until it holds (AssertionError after :data:`HANG_S`)."""
+    deadline = time.monotonic() + HANG_S
     while not cond():
-        if time.time() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no {what} after {HANG_S:.0f} s: the UI hangs")
         time.sleep(0.1)
+
+
+def _status(pg, pattern: str) -> None:
+    """Wait until the page's status line (``robomill · Status ...``) matches ``pattern``:
+    "ready" and "stopped" show once the action is over ("working: ..." while it runs)."""
+    from playwright.sync_api import expect
+
+    line = pg.get_by_text(re.compile(r"^robomill · Status")).first
+    expect(line).to_have_text(re.compile(rf"Status {pattern}"), timeout=HANG_MS)
+
+
+def _refitted(pg, effect: str) -> None:
+    """Wait for the end of the refit that adding ``effect`` started: its "Remove" button
+    (the status reads "ready" until the click is handled), then the status."""
+    stopped = pg.get_by_text(re.compile(r"^robomill · Status stopped"))
+    pg.get_by_role("button", name=f"Remove {effect}").or_(stopped).first.wait_for(timeout=HANG_MS)
+    _status(pg, "(ready|stopped)")
+
+
+def _settled(pg, ceiling: float = 60.0) -> bytes:
+    """A screenshot of the page once it has stopped changing (two alike in a row, 0.2 s
+    apart): the software renderer has finished its frames. After ``ceiling`` s, the last."""
+    deadline = time.monotonic() + ceiling
+    last = pg.screenshot()
+    while True:
+        pg.wait_for_timeout(200)
+        now = pg.screenshot()
+        if now == last or time.monotonic() > deadline:
+            return now
+        last = now
 
 
 def _png(data: bytes) -> np.ndarray:
@@ -128,31 +166,37 @@ def page(browser, ui, requests):
     pg.on("request", lambda r: requests.append(r.url))
     pg.on("websocket", lambda w: requests.append(w.url))
     pg.goto(ui.url)
-    pg.get_by_text("Connected").first.wait_for(timeout=30_000)
+    pg.get_by_text("Connected").first.wait_for(timeout=HANG_MS)
     ws = ui.workspace
     # The sample's cut is simulated and measured in the background; the page is usable
     # meanwhile (it shows the status), and the diagnosis follows.
-    _wait(lambda: (ws.diagnosis is not None and not ws.busy) or ws.error, 90, "the sample")
+    _status(pg, "(ready|stopped)")
     assert ws.error is None, ws.error
-    pg.get_by_text("Status ready").wait_for(timeout=10_000)
+    assert ws.diagnosis is not None and not ws.busy
     pg.add_style_tag(content=".mantine-Notifications-root { display: none !important; }")
     yield pg
     pg.close()
 
 
 def _shot(pg, name: str) -> np.ndarray:
+    """The settled page, saved as ``out/screenshots/<name>.png``; its pixels."""
     SHOTS.mkdir(parents=True, exist_ok=True)
-    data = pg.screenshot()
+    data = _settled(pg)
     (SHOTS / f"{name}.png").write_bytes(data)
     return _png(data)
 
 
 def _canvas(pg, ui) -> np.ndarray:
-    """Pixels of the 3-D view left of the GUI panel."""
-    time.sleep(1.0)  # let the software renderer finish the frame
+    """Pixels of the 3-D view left of the GUI panel, once the software renderer has drawn
+    the part's gouges (blue pixels) or the ceiling has passed."""
     panel = pg.get_by_text("Colour bar (µm)").bounding_box()
-    img = _shot(pg, "view")
-    return img[:, : int(panel["x"]) - 20]
+    deadline = time.monotonic() + HANG_S
+    while True:
+        img = _shot(pg, "view")[:, : int(panel["x"]) - 20]
+        r, b = img[..., 0], img[..., 2]
+        if ((b - r) > 60).sum() > 200 or time.monotonic() > deadline:
+            return img
+        pg.wait_for_timeout(250)
 
 
 def test_page_is_offline_and_draws_the_measured_part(page, ui, requests):
@@ -184,42 +228,39 @@ def test_page_is_offline_and_draws_the_measured_part(page, ui, requests):
 
 def test_add_the_top_candidate_refits_and_every_tab_sees_it(page, browser, ui):
     ws = ui.workspace
-    top = ws.diagnosis.candidates[0]["name"]
+    top = ws.diagnosis.candidates[0].name
     rms_before = ws.diagnosis.rms
     points_before = len(ui.panels.rms_plot.figure.data[0].y)
     page.get_by_role("tab", name="Diagnose").click()
     page.get_by_role("button", name=f"Add {top}").click()
-    _wait(lambda: top in ws.model.effects and not ws.busy, 30, f"the model with {top}")
+    _refitted(page, top)
     assert ws.model.effects == ("offset", top)
-    _wait(lambda: len(ui.panels.rms_plot.figure.data[0].y) == points_before + 1, 10, "the plot")
+    _wait(lambda: len(ui.panels.rms_plot.figure.data[0].y) == points_before + 1, "new RMS")
     assert ws.diagnosis.rms < rms_before
     assert ws.effect_history[-1] == (f"+ {top}", ws.diagnosis.rms)
-    page.get_by_role("button", name=f"Remove {top}").wait_for(timeout=10_000)
+    page.get_by_role("button", name=f"Remove {top}").wait_for(timeout=HANG_MS)
     # Colour the part by what the model still misses.
     page.get_by_role("tab", name="View").click()
     page.get_by_label("Map", exact=True).click()
     page.get_by_role("option", name="residual (measured - model)").click()
-    _wait(lambda: ui.view.map == "residual", 10, "the residual map")
+    _wait(lambda: ui.view.map == "residual", "residual map")
     page.get_by_role("tab", name="Diagnose").click()
-    time.sleep(1.5)
     _shot(page, "diagnosis")
     # A second tab shows the same, server-side state.
     other = browser.new_page(viewport={"width": 1400, "height": 900})
     try:
         other.goto(ui.url)
-        other.get_by_text("Connected").first.wait_for(timeout=30_000)
+        other.get_by_text("Connected").first.wait_for(timeout=HANG_MS)
         other.get_by_role("tab", name="Diagnose").click()
-        other.get_by_role("button", name=f"Remove {top}").wait_for(timeout=10_000)
+        other.get_by_role("button", name=f"Remove {top}").wait_for(timeout=HANG_MS)
         assert other.get_by_role("button", name=f"Add {top}").count() == 0
     finally:
         other.close()
     page.get_by_role("tab", name="Plots").click()
-    page.get_by_text("Residual RMS against the effects added").first.wait_for(timeout=10_000)
-    time.sleep(1.0)
+    page.get_by_text("Residual RMS against the effects added").first.wait_for(timeout=HANG_MS)
     _shot(page, "plots")
     page.get_by_role("tab", name="View").click()
     page.get_by_role("radio", name="Cell").or_(page.get_by_role("button", name="Cell")).click()
-    time.sleep(1.5)
     _shot(page, "cell")
 
 
@@ -229,9 +270,9 @@ def test_a_bad_point_file_shows_a_message(page, ui, data):
     page.get_by_label("Points", exact=True).click()
     page.get_by_role("option", name=f"{data.name}/measured/broken.csv").click()
     page.get_by_role("button", name="Load").click()
-    _wait(lambda: ws.error is not None and not ws.busy, 30, "the error")
+    _status(page, "stopped")  # the status read "ready" before: only the failure ends this
     assert "broken.csv:8" in ws.error and "NaN" in ws.error
-    page.get_by_text("broken.csv:8").first.wait_for(timeout=10_000)
+    page.get_by_text("broken.csv:8").first.wait_for(timeout=HANG_MS)
     _shot(page, "bad-file")
     # The server lives on: the sample is still there to go back to.
     assert ws.part is not None and ws.program is not None
@@ -253,23 +294,25 @@ def test_a_new_user_finds_adds_and_sees_the_hidden_effect(browser, tmp_path):
     pg = browser.new_page(viewport={"width": 1400, "height": 900})
     try:
         pg.goto(app.url)
-        pg.get_by_text("Connected").first.wait_for(timeout=30_000)
+        pg.get_by_text("Connected").first.wait_for(timeout=HANG_MS)
         ws = app.workspace
-        _wait(lambda: (ws.diagnosis is not None and not ws.busy) or ws.error, 180, "diagnosis")
+        _status(pg, "(ready|stopped)")
         assert ws.error is None, ws.error
+        assert ws.diagnosis is not None and not ws.busy
         d = ws.diagnosis
-        assert d.candidates[0]["name"] == "SpindleRunout", [c["name"] for c in d.candidates]
+        assert d.candidates[0].name == "SpindleRunout", [c.name for c in d.candidates]
         pg.get_by_role("tab", name="Diagnose").click()
-        pg.get_by_text("missing effect: SpindleRunout").first.wait_for(timeout=10_000)
+        pg.get_by_text("missing effect: SpindleRunout").first.wait_for(timeout=HANG_MS)
         points = len(app.panels.rms_plot.figure.data[0].y)
         pg.get_by_role("button", name="Add SpindleRunout").click()
-        _wait(lambda: "SpindleRunout" in ws.model.effects and not ws.busy, 120, "the refit")
-        _wait(lambda: len(app.panels.rms_plot.figure.data[0].y) == points + 1, 10, "the plot")
+        _refitted(pg, "SpindleRunout")
+        assert "SpindleRunout" in ws.model.effects and not ws.busy, ws.error
+        _wait(lambda: len(app.panels.rms_plot.figure.data[0].y) == points + 1, "new RMS")
         rms = app.panels.rms_plot.figure.data[0].y
         assert rms[-1] < 0.5 * rms[-2]  # 55 -> 17 um measured here
         assert ws.diagnosis.verdict.startswith("no systematic residual"), ws.diagnosis.verdict
         assert not ws.diagnosis.regions  # the residual map has nothing left to outline
-        pg.get_by_text("no systematic residual").first.wait_for(timeout=10_000)
+        pg.get_by_text("no systematic residual").first.wait_for(timeout=HANG_MS)
         _shot(pg, "hidden-effect-added")
     finally:
         pg.close()

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import click
 import numpy as np
 import open3d as o3d
 import pytest
@@ -14,7 +15,7 @@ from click.testing import CliRunner
 
 from cam.part import load_part
 from cam.surface import surface_area
-from compensation.cli import main
+from compensation.cli import COMMANDS, main
 
 
 def test_version_and_help_on_every_command():
@@ -23,10 +24,35 @@ def test_version_and_help_on_every_command():
     assert res.exit_code == 0 and "robomill, version 0.1.0" in res.output
     res = runner.invoke(main, ["--help"])
     assert res.exit_code == 0
-    for name, cmd in main.commands.items():
+    ctx = click.Context(main)
+    for name in main.list_commands(ctx):  # the lazy group imports each command here
+        cmd = main.get_command(ctx, name)
         assert name in res.output
         sub = runner.invoke(main, [name, "--help"])
         assert sub.exit_code == 0 and cmd.get_short_help_str()[:20] in sub.output
+
+
+def test_help_lists_the_commands_without_importing_them():
+    # The registry's help is each command's own first paragraph, so the listing is the one
+    # click writes from the commands themselves, at any terminal width.
+    ctx = click.Context(main)
+    for name, (target, help) in COMMANDS.items():
+        cmd = main.get_command(ctx, name)
+        assert cmd.callback.__module__ == target.partition(":")[0]
+        for limit in (30, 45, 80, 200):
+            stub = click.Command(name, help=help)
+            assert stub.get_short_help_str(limit) == cmd.get_short_help_str(limit), name
+    code = (
+        "import sys; from compensation.cli import main\n"
+        "try: main(['--help'])\n"
+        "except SystemExit: pass\n"
+        "heavy = {'numpy', 'scipy', 'cvxpy', 'trimesh', 'pinocchio', 'open3d', 'matplotlib',"
+        " 'cam', 'robotprog', 'metrology', 'web'}\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy))"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "part-info" in run.stdout and "ui  " in run.stdout
+    assert run.stdout.splitlines()[-1] == "[]"
 
 
 def test_console_script_is_installed():

@@ -20,7 +20,6 @@ from compensation.diagnose import (
     contact_map,
     diagnose,
     generating_samples,
-    nominal_program,
     predict,
     write_diagnosis,
 )
@@ -37,9 +36,10 @@ from compensation.effects import (
     ToolWear,
 )
 from compensation.model import build_effects, load_model
-from compensation.world import WorldEffect, load_world, simulate
+from compensation.sim import WorldEffect, load_world, simulate
 from metrology.tracker import sampling_grid
 from robotprog.cell import load_cell
+from robotprog.program import nominal_program
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "samples" / "models"
@@ -241,34 +241,35 @@ def test_parameter_covariance_keeps_the_prior_spread_where_the_data_see_nothing(
     one has 1 / (J^T J / s2 + 12 / (hi - lo)^2), within 1 % of s2 (J^T J)^-1; and the
     prior-centred fit leaves the blind parameter at the prior's centre and fits the seen
     one as a ridge would."""
-    from compensation.diagnose import _covariance, _noise, _solve
+    from compensation.diagnose import noise_covariance
+    from compensation.effects import BoundedGLS, parameter_covariance
 
     rng = np.random.default_rng(21)
     n = 200
     J = np.column_stack([rng.standard_normal(n), np.zeros(n)])
     lo, hi = np.array([-1.0, -0.01]), np.array([1.0, 0.01])
-    cov = _covariance(J, 0.25, lo, hi)
+    cov = parameter_covariance(J, 0.25, lo, hi)
     assert cov[1, 1] == pytest.approx(0.02**2 / 12, rel=1e-9)
     assert cov[0, 0] == pytest.approx(1 / (J[:, 0] @ J[:, 0] / 0.25 + 12 / 2.0**2), rel=1e-9)
     assert cov[0, 0] == pytest.approx(0.25 / (J[:, 0] @ J[:, 0]), rel=0.01)
     # The fit, white noise of sigma 1 (no frame, no wander): y = 0.3 x0 + noise.
-    noise = _noise(1.0, np.zeros((n, 6)), np.zeros((6, 6)))
+    noise = noise_covariance(1.0, np.zeros((n, 6)), np.zeros((6, 6)))
     y = 0.3 * J[:, 0] + rng.normal(0, 0.5, n)
-    fit = _solve(y, J, lo, hi, noise, prior_center=np.array([0.0, 0.004]))
-    assert fit.beta[1] == pytest.approx(0.004, abs=1e-9)
+    fit = BoundedGLS(lo, hi, noise, prior_center=np.array([0.0, 0.004])).fit(J, y)
+    assert fit.coef_[1] == pytest.approx(0.004, abs=1e-9)
     # Ridge closed form (whitened by sigma 1; prior precision 12 / 2^2 about 0).
     x = J[:, 0]
-    assert fit.beta[0] == pytest.approx(x @ y / (x @ x + 3.0), rel=1e-6)
+    assert fit.coef_[0] == pytest.approx(x @ y / (x @ x + 3.0), rel=1e-6)
 
 
 @pytest.mark.parametrize("rows", [20, 3000])  # the SVD, and the Gram matrix of a tall C
 def test_low_rank_factor_reproduces_the_covariance(rows):
-    from compensation.diagnose import _low_rank
+    from compensation.diagnose import low_rank
 
     rng = np.random.default_rng(6)
     C = rng.standard_normal((rows, 12)) * 0.004
     C[:, 11] = C[:, 0] + C[:, 1]  # rank 11
-    U, s = _low_rank(C, 0.01)
+    U, s = low_rank(C, 0.01)
     assert s.size == 11 and np.all(np.diff(s) <= 0)
     np.testing.assert_allclose(U.T @ U, np.eye(11), atol=1e-9)
     np.testing.assert_allclose((U * s**2) @ U.T, C @ C.T, atol=1e-12)
@@ -297,19 +298,19 @@ def test_runout_found_ranked_first_with_interval_and_explained():
     true = 0.08
     _, d = run("xiong2020-blade", model, [SpindleRunout(runout=true)], seed=3)
     assert d.systematic
-    top = d.candidates[0]["name"]
+    top = d.candidates[0].name
     if top != "SpindleRunout":
         # On this nearly flat flank a tilted spindle cuts like runout plus a frame rotation:
         # measured 0.4 apart in BIC. Then the pair must be reported, not a winner.
         pair = {"SpindleRunout", top}
         assert any(set(p["pair"]) == pair for p in d.confusable), d.confusable
         assert "confusable with SpindleRunout" in d.verdict
-    c = next(c for c in d.candidates if c["name"] == "SpindleRunout")
-    _, lo, hi = c["params"]["runout"]
+    c = next(c for c in d.candidates if c.name == "SpindleRunout")
+    _, lo, hi = c.params["runout"]
     assert lo <= true <= hi and hi - lo < 0.06
     assert d.explained and d.proposed in ("SpindleRunout", top)
     assert d.regions and d.regions[0]["mean_mm"] < 0  # cut deeper: overcut
-    assert "runout" in c["explanation"]
+    assert "runout" in c.explanation
 
 
 @pytest.mark.slow
@@ -317,7 +318,7 @@ def test_joint_offsets_found_and_refit_falls_to_the_floor():
     part, cell, program, model, _ = setup()
     hidden = JointZeroOffsets(d2=4e-4, d3=-3e-4, d5=5e-4)
     sim, d = run("xiong2020-blade", model, [hidden], seed=4)
-    assert d.candidates[0]["name"] == "JointZeroOffsets"
+    assert d.candidates[0].name == "JointZeroOffsets"
     res = add_and_refit(
         part,
         cell,
@@ -339,13 +340,13 @@ def test_two_hidden_effects_found_one_after_the_other():
     truth = {"SpindleRunout", "SpindleTilt"}
     hidden = [SpindleRunout(runout=0.08), SpindleTilt(ax=4e-3, ay=-3e-3)]
     sim, d1 = run("xiong2020-blade", model, hidden, seed=9)
-    first = d1.candidates[0]["name"]
+    first = d1.candidates[0].name
     assert first in truth and d1.proposed == first and not d1.explained  # partly
     kw = {"program": program, "dexels": DEXELS, "cache": CACHE}
     m2 = model.with_effect(first)
     d2 = diagnose(part, cell, sim.points, m2, **kw)
-    assert d2.systematic and d2.candidates[0]["name"] == (truth - {first}).pop()
-    d3 = diagnose(part, cell, sim.points, m2.with_effect(d2.candidates[0]["name"]), **kw)
+    assert d2.systematic and d2.candidates[0].name == (truth - {first}).pop()
+    d3 = diagnose(part, cell, sim.points, m2.with_effect(d2.candidates[0].name), **kw)
     assert not d3.systematic and d3.rms < 0.5 * d1.rms
 
 
@@ -436,8 +437,8 @@ def test_user_effect_from_a_plugin_file_becomes_a_candidate(tmp_path):
     part, cell, program, _, _ = setup()
     sim = simulate(part, cell, world_with("xiong2020-blade", model, [step]), program, seed=6)
     d = diagnose(part, cell, sim.points, model, program=program, dexels=DEXELS, cache=CACHE)
-    assert d.candidates[0]["name"] == "RadiusStep"
-    _, lo, hi = d.candidates[0]["params"]["step"]
+    assert d.candidates[0].name == "RadiusStep"
+    _, lo, hi = d.candidates[0].params["step"]
     assert lo <= 0.06 <= hi
 
 
@@ -461,8 +462,8 @@ def test_user_effect_from_an_entry_point_becomes_a_candidate(tmp_path, monkeypat
     part, cell, program, _, _ = setup()
     sim = simulate(part, cell, world_with("xiong2020-blade", model, [step]), program, seed=8)
     d = diagnose(part, cell, sim.points, model, program=program, dexels=DEXELS, cache=CACHE)
-    assert d.candidates[0]["name"] == "RadiusStep" and d.proposed == "RadiusStep"
-    _, lo, hi = d.candidates[0]["params"]["step"]
+    assert d.candidates[0].name == "RadiusStep" and d.proposed == "RadiusStep"
+    _, lo, hi = d.candidates[0].params["step"]
     assert lo <= -0.05 <= hi
 
 
@@ -497,7 +498,7 @@ def test_write_diagnosis_and_cli(tmp_path):
     files = write_diagnosis(d, tmp_path / "lib")
     assert {f.name for f in files} >= {"diagnosis.json", "diagnosis.txt", "diagnosis_maps.png"}
     got = json.loads((tmp_path / "lib" / "diagnosis.json").read_text())
-    assert [c["name"] for c in got["candidates"]] == [c["name"] for c in d.candidates]
+    assert [c["name"] for c in got["candidates"]] == [c.name for c in d.candidates]
     assert "SpindleRunout" in [c["name"] for c in got["candidates"][:2]]
     assert got["noise"]["path_sigma_mm"] == pytest.approx(d.noise["path_sigma_mm"])
     res = CliRunner().invoke(

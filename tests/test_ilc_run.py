@@ -14,14 +14,14 @@ from click.testing import CliRunner
 from cam.cutsim import simulate_cut
 from cam.part import load_part
 from cam.plan import plan_tool_path
-from compensation.ilc_run import (
+from compensation.sim import (
     ilc_setup,
+    load_world,
     measure,
     run_method,
     tool_jacobians,
     write_ilc,
 )
-from compensation.world import load_world
 from robotprog.cell import load_cell
 from robotprog.dynamics import execute_dynamic, modes, tcp_frame
 from robotprog.execution import execute
@@ -192,7 +192,7 @@ def test_divergence_stops_and_keeps_the_best_program(norm_optimal_above):
     # the run stops with the uncorrected program as the best one.
     setup, above = norm_optimal_above
     fast_moves = setup.program
-    import compensation.ilc_run as ir
+    import compensation.sim.ilc as ir
 
     real = ir.ilclaw.norm_optimal
 

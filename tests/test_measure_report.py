@@ -12,7 +12,7 @@ from scipy.interpolate import RegularGridInterpolator
 
 from cam.part import load_part
 from compensation.cli import main
-from compensation.world import load_world, simulate, write_simulation
+from compensation.sim import load_world, simulate, write_simulation
 from metrology.importers import load_points
 from metrology.report import measure
 from robotprog.cell import load_cell
@@ -23,9 +23,9 @@ WORLD = ROOT / "samples" / "worlds" / "default.toml"
 
 
 @pytest.fixture(scope="module", params=SAMPLE_PARTS, ids=[p.parent.name for p in SAMPLE_PARTS])
-def simulated(request, tmp_path_factory):
-    part = load_part(request.param)
-    sim = simulate(part, load_cell(CELL), load_world(WORLD, part))
+def simulated(request, tmp_path_factory, default_cut):
+    sim = default_cut(request.param.parent.name)
+    part = sim.part
     out = tmp_path_factory.mktemp(part.name)
     write_simulation(sim, out)
     return part, sim, out, request.param

@@ -10,7 +10,6 @@ import pytest
 from cam.distance import signed_distance
 from cam.part import load_part
 from cam.plan import plan_tool_path
-from compensation.loop import FEATURE_POINTS, closed_loop, same_configuration
 from compensation.mirror import (
     CompensationWarning,
     compensate_path,
@@ -19,9 +18,9 @@ from compensation.mirror import (
     mirror_points,
     response_gain,
 )
-from compensation.world import load_world
+from compensation.sim import FEATURE_POINTS, closed_loop, load_world
 from robotprog.cell import load_cell
-from robotprog.ik import solve_path
+from robotprog.ik import same_configuration, solve_path
 from tests.conftest import ROOT
 
 XIONG = ROOT / "samples" / "xiong2020-blade" / "part.toml"
@@ -228,20 +227,18 @@ def test_loop_cli_writes_the_iteration_table(tmp_path):
     assert md.count("\n| 0 |") == 1 and "![loop](loop.png)" in md and md.count("%") == 15
 
 
-def test_frame_error_field_recovers_an_injected_rigid_error():
+def test_frame_error_field_recovers_an_injected_rigid_error(default_cut):
     """Known truth: errors = true error + the signature of a known small rigid motion of
     the frame + white noise; the projection returns the rigid part to the noise's share."""
     from dataclasses import replace
 
-    from compensation.loop import frame_error_field
-    from compensation.world import simulate
+    from compensation.sim import frame_error_field
     from metrology.report import measure
 
-    part = load_part(XIONG)
-    world = load_world(WORLD, part)
+    sim = default_cut("xiong2020-blade")
+    part = sim.part
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sim = simulate(part, load_cell(CELL), world)
         m = measure(part, sim.points, max_patches=4)
     truth = sim.cut.error_at(np.column_stack([m.u, m.v]))
     n = part.surface.normals(m.u, m.v)
@@ -261,7 +258,7 @@ def test_frame_error_field_recovers_an_injected_rigid_error():
     # and a broad bump, which the rigid signatures of the curved blade partly take in, is
     # found by the rigid z.
     from compensation.diagnose import datum_frame_covariance
-    from compensation.loop import _systematic_z, frame_free_tests
+    from compensation.sim import frame_free_tests, systematic_z
 
     rows = np.column_stack([n, np.cross(m.centres, n)])
     cov = datum_frame_covariance(part, m.points, m.T_part_tracker)
@@ -269,7 +266,7 @@ def test_frame_error_field_recovers_an_injected_rigid_error():
     z_frame, rigid_z = frame_free_tests(part, replace(m, error=frame + noise))
     assert z_frame < 2.33 and rigid_z < 2.33
     z_frame, rigid_z = frame_free_tests(part, replace(m, error=6 * frame + noise))
-    assert _systematic_z(replace(m, error=6 * frame + noise)) >= 2.33
+    assert systematic_z(replace(m, error=6 * frame + noise)) >= 2.33
     assert z_frame < 2.33 and rigid_z >= 2.33
     wave = 0.02 * np.sin(4 * np.pi * m.u)
     z_frame, _ = frame_free_tests(part, replace(m, error=wave + noise))
@@ -279,7 +276,7 @@ def test_frame_error_field_recovers_an_injected_rigid_error():
     assert max(z_frame, rigid_z) >= 2.33
 
 
-def test_frame_free_tests_take_the_stated_path_wander_as_noise():
+def test_frame_free_tests_take_the_stated_path_wander_as_noise(default_cut):
     """Known truth: measured errors = a draw of the path wander a model states (15 um,
     0.5 s, on the times the nominal program cuts the points) + a draw of the frame's error
     + white noise. On the 15 mm blade the wander moves the part almost rigidly: read as
@@ -287,22 +284,16 @@ def test_frame_free_tests_take_the_stated_path_wander_as_noise():
     is still found."""
     from dataclasses import replace
 
-    from compensation.diagnose import (
-        datum_frame_covariance,
-        nominal_program,
-        predict,
-        wander_noise,
-    )
-    from compensation.loop import CutNoise, frame_free_tests
+    from compensation.diagnose import datum_frame_covariance, predict, wander_noise
     from compensation.model import build_effects, load_model
-    from compensation.world import simulate
+    from compensation.sim import CutNoise, frame_free_tests
     from metrology.report import measure
+    from robotprog.program import nominal_program
 
-    part, cell = load_part(XIONG), load_cell(CELL)
-    world = load_world(WORLD, part)
+    sim = default_cut("xiong2020-blade")
+    part, cell = sim.part, load_cell(CELL)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sim = simulate(part, cell, world)
         m = measure(part, sim.points, max_patches=4)
     model = load_model(ROOT / "samples" / "models" / "nominal.toml")
     run = predict(part, nominal_program(part, cell), build_effects(model, part, cell)).execution
@@ -365,25 +356,24 @@ def test_loop_names_a_bad_model_file(tmp_path):
     assert f"{bad}:4: effect[0].type: must be one of" in res.output
 
 
-def test_rigid_filter_mirrors_the_kalman_share_of_the_rigid_part():
+def test_rigid_filter_mirrors_the_kalman_share_of_the_rigid_part(default_cut):
     """Closed forms of one Kalman step on the field's rigid part: before any compensation
     everything is mirrored; with a prior equal to the measurement's noise covariance R
     half of it is (K = R (2R)^-1), the non-rigid part is untouched, and the posterior is
     R / 2 plus the applied correction's gain-error term."""
-    from compensation.loop import (
+    from compensation.sim import (
         GAIN_ERROR,
         RigidPrior,
-        _noise_terms,
+        noise_terms,
         rigid_filter,
         rigid_signature,
     )
-    from compensation.world import simulate
     from metrology.report import measure
 
-    part = load_part(XIONG)
+    sim = default_cut("xiong2020-blade")
+    part = sim.part
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sim = simulate(part, load_cell(CELL), load_world(WORLD, part))
         m = measure(part, sim.points, max_patches=4)
     theta = np.array([0.004, -0.006, 0.01, 3e-4, -2e-4, 1e-4])  # mm, rad
     rigid = rigid_signature(part, theta)
@@ -392,7 +382,7 @@ def test_rigid_filter_mirrors_the_kalman_share_of_the_rigid_part():
         return rigid(u, v) + 0.01 * np.sin(6 * np.asarray(u))
 
     ok = m.valid
-    rows, sigma, _, cov = _noise_terms(part, m)
+    rows, sigma, _, cov = noise_terms(part, m)
     pinv = np.linalg.pinv(rows)
     R = cov + sigma**2 * pinv @ pinv.T
     r = pinv @ field(m.u[ok], m.v[ok])
@@ -445,7 +435,7 @@ def test_along_rulings_keeps_the_straight_line_part_of_the_field():
 def test_gain_scale_is_the_maximum_likelihood_scale():
     """Against the Gaussian likelihood of r ~ N(0, known + b gain + R) on a fine grid of b,
     evaluated directly (log det and solve, no eigenvectors)."""
-    from compensation.loop import gain_scale
+    from compensation.sim import gain_scale
 
     rng = np.random.default_rng(5)
 
@@ -473,21 +463,20 @@ def test_gain_scale_is_the_maximum_likelihood_scale():
         assert b == pytest.approx(ref, abs=2e-3)
 
 
-def test_repeat_scale_is_the_spread_of_repeat_cuts_against_the_stated_noise():
+def test_repeat_scale_is_the_spread_of_repeat_cuts_against_the_stated_noise(default_cut):
     """Parts whose rigid parts differ by draws of N(0, c R): the scale is tr(R^-1 S) / 6 of
     their sample covariance S (c = 2: 2 within 5 % over 400 parts), never below 1."""
     from dataclasses import replace
 
-    from compensation.loop import _rigid_rows, repeat_scale, rigid_part
-    from compensation.world import simulate
+    from compensation.sim import repeat_scale, rigid_part, rigid_rows
     from metrology.report import measure
 
-    part = load_part(XIONG)
+    sim = default_cut("xiong2020-blade")
+    part = sim.part
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sim = simulate(part, load_cell(CELL), load_world(WORLD, part))
         m = measure(part, sim.points, max_patches=4)
-    X = _rigid_rows(part, m)
+    X = rigid_rows(part, m)
     R = rigid_part(part, m)[1]
     L = np.linalg.cholesky(R)
     rng = np.random.default_rng(8)
@@ -509,19 +498,17 @@ def test_repeat_scale_is_the_spread_of_repeat_cuts_against_the_stated_noise():
 
 
 @pytest.fixture(scope="module")
-def twisted_measured():
+def twisted_measured(default_cut):
     """One twisted blade cut in the default world and measured, with the cut's clock."""
-    from compensation.diagnose import nominal_program
-    from compensation.loop import CutNoise
-    from compensation.world import simulate
+    from compensation.sim import CutNoise
     from metrology.report import measure
     from robotprog.execution import execute
+    from robotprog.program import nominal_program
 
-    part = load_part(ROOT / "samples" / "twisted-blade" / "part.toml")
-    cell = load_cell(CELL)
+    sim = default_cut("twisted-blade")
+    part, cell = sim.part, load_cell(CELL)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sim = simulate(part, cell, load_world(WORLD, part))
         m = measure(part, sim.points, max_patches=4)
     return part, m, CutNoise(execute(nominal_program(part, cell), part, []))
 
@@ -535,10 +522,10 @@ def _noise_draws(part, m, noise, shared, white, k, seed):
     from dataclasses import replace
 
     from compensation.diagnose import datum_frame_covariance
-    from compensation.loop import _rigid_rows
+    from compensation.sim import rigid_rows
 
     ok = m.valid
-    rows = _rigid_rows(part, m)
+    rows = rigid_rows(part, m)
     cov = datum_frame_covariance(part, m.points, m.T_part_tracker)
     t = noise.times(part, m)
     C = shared[0] ** 2 * np.exp(-np.abs(t[:, None] - t[None, :]) / shared[1])
@@ -558,7 +545,7 @@ def test_shared_noise_recovers_a_known_error_along_the_rulings(twisted_measured)
     """Known truth: repeat measurements that differ by the frame's error, 8 um of white
     noise and 15 um shared by the points cut at one instant (0.2 s): maximum likelihood
     over 8 repeats gives them back; without the shared error it finds next to none."""
-    from compensation.loop import shared_noise
+    from compensation.sim import shared_noise
 
     part, m, noise = twisted_measured
     draws = _noise_draws(part, m, noise, (0.015, 0.2), 0.008, 8, 5)
@@ -580,7 +567,7 @@ def test_frame_free_tests_take_the_shared_error_as_noise(twisted_measured):
     from dataclasses import replace
 
     from compensation.diagnose import white_sigma
-    from compensation.loop import frame_free_tests
+    from compensation.sim import frame_free_tests
 
     part, m, noise = twisted_measured
     # The white noise is not taken below the tracker's on the datum faces: inject more.

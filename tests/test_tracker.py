@@ -11,8 +11,9 @@ from scipy.stats import chi
 from cam import se3
 from cam.errors import InputFileError
 from cam.part import load_part
+from cam.stats import CHI3_95
 from metrology.points import PointSet, read_points, write_points
-from metrology.tracker import CHI3_95, Tracker, sampling_grid
+from metrology.tracker import Tracker, sampling_grid
 from tests.conftest import ROOT
 
 XIONG = ROOT / "samples" / "xiong2020-blade" / "part.toml"

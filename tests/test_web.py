@@ -26,6 +26,7 @@ from cam.part import load_part
 from metrology.points import PointSet, write_points
 from metrology.tracker import sampling_grid
 from web.colors import MISSING_RGB, colour_bar_image, colour_limit, diverging_rgb
+from web.files import NONE, is_points_file, list_data_files
 from web.scene import (
     cylinder_instances,
     displaced,
@@ -35,7 +36,7 @@ from web.scene import (
     region_outline,
     surface_grid,
 )
-from web.state import NONE, Workspace, is_points_file, list_data_files
+from web.state import Workspace
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "samples"
@@ -67,6 +68,19 @@ class FakeModel:
 
 
 @dataclass(frozen=True, eq=False)
+class FakeCandidate:
+    """The fields of a diagnosis candidate the UI reads."""
+
+    name: str
+    explanation: str
+    params: dict
+    bic: float
+    rms_after: float
+    z_after: float
+    share: float
+
+
+@dataclass(frozen=True, eq=False)
 class FakeDiagnosis:
     model: FakeModel
     uv: np.ndarray
@@ -80,7 +94,7 @@ class FakeDiagnosis:
     moran_z: float
     z_critical: float
     regions: tuple[dict, ...]
-    candidates: tuple[dict, ...]
+    candidates: tuple[FakeCandidate, ...]
     verdict: str
 
 
@@ -139,17 +153,17 @@ class FakeBackend:
             c, s, r2 = _fit(u, v, e, names)
             rss = float(r2 @ r2)
             cands.append(
-                {
-                    "name": name,
-                    "explanation": SHAPES[name][1],
-                    "params": {"amplitude_mm": (c[-1], c[-1] - 1.96 * s[-1], c[-1] + 1.96 * s[-1])},
-                    "bic": n * np.log(rss / n) + len(names) * np.log(n),
-                    "rms_after": float(np.sqrt(rss / n)),
-                    "z_after": z_of(names, r2),
-                    "share": 1.0 - rss / max(float(r @ r), 1e-30),
-                }
+                FakeCandidate(
+                    name=name,
+                    explanation=SHAPES[name][1],
+                    params={"amplitude_mm": (c[-1], c[-1] - 1.96 * s[-1], c[-1] + 1.96 * s[-1])},
+                    bic=n * np.log(rss / n) + len(names) * np.log(n),
+                    rms_after=float(np.sqrt(rss / n)),
+                    z_after=z_of(names, r2),
+                    share=1.0 - rss / max(float(r @ r), 1e-30),
+                )
             )
-        cands.sort(key=lambda c: c["bic"])
+        cands.sort(key=lambda c: c.bic)
         # Regions: the cells of a 3 x 2 split of the probed box whose mean residual is
         # beyond three standard errors.
         regions = []
@@ -169,7 +183,7 @@ class FakeBackend:
                         }
                     )
         z = z_of(model.effects, r)
-        verdict = f"the model misses {cands[0]['name']}" if cands and z > 2.33 else "the model fits"
+        verdict = f"the model misses {cands[0].name}" if cands and z > 2.33 else "the model fits"
         if progress:
             progress(1.0)
         return FakeDiagnosis(
@@ -429,7 +443,7 @@ def test_add_and_remove_effects_refit(loaded):
     assert ws.model.effects == ("offset",)
     # The truth is offset + tilt along u: the best candidate is tilt_u, and adding it
     # leaves only the probing noise (about NOISE along the normal, plus alignment).
-    assert d0.candidates[0]["name"] == "tilt_u"
+    assert d0.candidates[0].name == "tilt_u"
     assert d0.rms > 3 * NOISE
     calls = backend.calls
     assert ws.add_effect("tilt_u")
@@ -535,7 +549,7 @@ def test_server_binds_loopback_and_renders_the_state(loaded):
         assert p.files["points"].value.endswith("measured/blade.csv")
         buttons = set(p._effect_buttons)
         assert "remove:offset" in buttons
-        assert {f"add:{c['name']}" for c in ws.diagnosis.candidates} <= buttons
+        assert {f"add:{c.name}" for c in ws.diagnosis.candidates} <= buttons
         assert len(p.rms_plot.figure.data[0].y) == len(ws.effect_history)
         assert ui.view.limit >= ws.tolerance
         ui.view.set_time(1.0)

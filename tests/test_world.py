@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from cam.errors import InputFileError
 from cam.part import load_part
 from compensation.cli import main
-from compensation.world import load_world
+from compensation.sim import load_world
 from metrology.points import read_points
 from tests.conftest import ROOT
 
@@ -83,25 +83,21 @@ def test_bad_world_files(tmp_path, old, new, needle):
         load_world(path, load_part(XIONG))
 
 
-def _cut_stats(part_file, world_file=WORLD):
-    from compensation.world import simulate
-    from robotprog.cell import load_cell
-
-    part = load_part(part_file)
-    sim = simulate(part, load_cell(CELL), load_world(world_file, part))
+def _cut_stats(default_cut, part_file):
+    sim = default_cut(part_file.parent.name)
     st = sim.error_stats()
     return st["mean_abs_mm"], st["max_abs_mm"], sim.cut.cut.mean()
 
 
-def test_default_world_reproduces_the_papers_error_before_compensation():
+def test_default_world_reproduces_the_papers_error_before_compensation(default_cut):
     # The closed-loop flank-milling paper, before compensation: mean |e| 0.3555 mm, max
     # 0.4896 mm on this part; the default world is calibrated to within 10 % of both.
-    mean, peak, _ = _cut_stats(XIONG)
+    mean, peak, _ = _cut_stats(default_cut, XIONG)
     assert mean == pytest.approx(0.3555, rel=0.10)
     assert peak == pytest.approx(0.4896, rel=0.10)
 
 
-def test_default_world_machines_every_sample_part(sample_part_path):
-    mean, peak, cut = _cut_stats(sample_part_path)
+def test_default_world_machines_every_sample_part(sample_part_path, default_cut):
+    mean, peak, cut = _cut_stats(default_cut, sample_part_path)
     # The same robot errors on another part: errors of the same order, the surface cut.
     assert 0.02 < mean < 0.6 and peak < 1.0 and cut > 0.95

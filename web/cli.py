@@ -8,37 +8,36 @@ from pathlib import Path
 
 import click
 
-from compensation.cli_options import out_option
+from compensation.cli.options import (
+    cell_option,
+    file_option,
+    model_option,
+    out_option,
+    part_option,
+    setting,
+    world_option,
+)
 
 __all__ = ["ui"]
 
-_file = click.Path(dir_okay=False, path_type=Path)
-
 
 @click.command("ui")
-@click.option("--part", type=_file, default=None, help="Part file (default: the bundled sample).")
-@click.option("--cell", type=_file, default=None, help="Cell file (default: kr210-flank).")
-@click.option(
+@part_option("Part file (default: the bundled sample).", "part", default=None)
+@cell_option("Cell file (default: kr210-flank).", "cell", default=None)
+@file_option(
     "--points",
-    type=_file,
     default=None,
     help="Measured point file (default: simulate one cut in the world and measure it).",
 )
-@click.option("--model", type=_file, default=None, help="Model file of the diagnosis.")
-@click.option(
-    "--world", type=_file, default=None, help="World file to simulate (default: default.toml)."
+@model_option("Model file of the diagnosis.", "model", default=None)
+@world_option("World file to simulate (default: default.toml).", "world")
+@setting(
+    "--host", default="127.0.0.1", help="Interface to bind; 0.0.0.0 opens the page to the network."
 )
-@click.option(
-    "--host",
-    default="127.0.0.1",
-    show_default=True,
-    help="Interface to bind; 0.0.0.0 opens the page to the network.",
-)
-@click.option(
+@setting(
     "--port",
     type=click.IntRange(0, 65535),
     default=8080,
-    show_default=True,
     help="Port (0: any free one; a busy one moves to the next free port).",
 )
 @click.option(

@@ -15,9 +15,9 @@ import time
 import numpy as np
 
 from web.colors import colour_bar_image
+from web.files import KINDS, NONE
 from web.plots import histogram_figure, iteration_figure, rms_figure
 from web.scene import MAPS
-from web.state import KINDS, NONE
 
 __all__ = ["Panels", "diagnosis_markdown", "measurement_markdown"]
 
@@ -90,8 +90,8 @@ def diagnosis_markdown(d, model) -> str:
         ]
         for i, c in enumerate(d.candidates, start=1):
             lines.append(
-                f"| {i} | {c['name']} | {_um(c['rms_after'])} | {c['z_after']:+.2f} | "
-                f"{100 * c['share']:.0f} % |"
+                f"| {i} | {c.name} | {_um(c.rms_after)} | {c.z_after:+.2f} | "
+                f"{100 * c.share:.0f} % |"
             )
     else:
         lines.append("No candidate effect left to add.")
@@ -362,12 +362,12 @@ class Panels:
         with self._effects_folder:
             if ws.diagnosis is not None:
                 for i, c in enumerate(ws.diagnosis.candidates, start=1):
-                    name = c["name"]
+                    name = c.name
                     self.gui.add_markdown(
-                        f"**{i}. {name}**: {c['explanation']}. Fitted: {_params(c['params'])}; "
-                        f"RMS after {_um(c['rms_after'])}."
+                        f"**{i}. {name}**: {c.explanation}. Fitted: {_params(c.params)}; "
+                        f"RMS after {_um(c.rms_after)}."
                     )
-                    b = self.gui.add_button(f"Add {name}", hint=c["explanation"], color="green")
+                    b = self.gui.add_button(f"Add {name}", hint=c.explanation, color="green")
                     b.on_click(lambda _, n=name: ws.submit("add_effect", n))
                     self._effect_buttons[f"add:{name}"] = b
             for name in ws.model.effects:

@@ -49,7 +49,7 @@ def rms_figure(history: Sequence[tuple[str, float]]):
 def iteration_figure(iterations: Sequence) -> object:
     """Mean |e| (µm) per compensation iteration (0 = the cut measured first): measured,
     truth (simulated world only) and predicted before the cut; items with the attributes
-    of :class:`web.state.Iteration`."""
+    of :class:`web.pipeline.Iteration`."""
     import plotly.graph_objects as go
 
     fig = go.Figure()

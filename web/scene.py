@@ -502,18 +502,7 @@ class SceneView:
         ws = self.ws
         if ws.cell is None:
             return
-        wxyz, pos = _to_m(ws.cell.T_world_base)
-        self._h["base"] = self.scene.add_frame(
-            "/cell/base",
-            axes_length=0.3,
-            axes_radius=0.012,
-            wxyz=wxyz,
-            position=pos,
-            visible=self.layers["frames"],
-        )
-        self._h["base_label"] = self.scene.add_label(
-            "/cell/base/label", "robot base", visible=self.layers["frames"]
-        )
+        self._labelled_frame("base", "robot base", ws.cell.T_world_base, 0.3, 0.012)
         T = None
         if ws.measurement is not None:
             # Where the alignment puts the tracker (T_world_part T_part_tracker).
@@ -522,17 +511,24 @@ class SceneView:
             T = ws.world.tracker.T_world_tracker
         if T is None:
             return
+        self._labelled_frame("tracker", "laser tracker", T, 0.25, 0.01)
+
+    def _labelled_frame(
+        self, key: str, text: str, T: np.ndarray, length: float, radius: float
+    ) -> None:
+        """The frame /cell/KEY at T (4x4, mm, world frame) with axes ``length`` and
+        ``radius`` (m) and the label ``text``, in the frames layer."""
         wxyz, pos = _to_m(T)
-        self._h["tracker"] = self.scene.add_frame(
-            "/cell/tracker",
-            axes_length=0.25,
-            axes_radius=0.01,
+        self._h[key] = self.scene.add_frame(
+            f"/cell/{key}",
+            axes_length=length,
+            axes_radius=radius,
             wxyz=wxyz,
             position=pos,
             visible=self.layers["frames"],
         )
-        self._h["tracker_label"] = self.scene.add_label(
-            "/cell/tracker/label", "laser tracker", visible=self.layers["frames"]
+        self._h[f"{key}_label"] = self.scene.add_label(
+            f"/cell/{key}/label", text, visible=self.layers["frames"]
         )
 
     def set_layer(self, layer: str, visible: bool) -> None:

@@ -10,19 +10,19 @@ a time on a worker thread (:meth:`Workspace.submit`); listeners get the names of
 of the state that changed, so the viser layer re-renders only those. Several browser tabs
 share one workspace.
 
-Files are only ever chosen from the lists of :meth:`Workspace.choices` (the data folders'
-part, cell, point, model and world files, plus the files named on the command line); a
-name that is not listed is refused, never opened. Units: mm, s, rad, part frame.
+Files are only ever chosen from the lists of :meth:`Workspace.choices` (:mod:`web.files`);
+a name that is not listed is refused, never opened. The steps themselves (planning,
+simulating, measuring, compensating, exporting) are the functions of :mod:`web.pipeline`.
+Units: mm, s, rad, part frame.
 """
 
 from __future__ import annotations
 
-import os
 import queue
 import threading
 import traceback
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -31,127 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from cam.errors import InputFileError
+from web import pipeline
+from web.files import KINDS, DataFiles, Sources
+from web.pipeline import Iteration, StepFailed
 
-__all__ = [
-    "KINDS",
-    "NONE",
-    "Iteration",
-    "Sources",
-    "Workspace",
-    "diagnosis_backend",
-    "is_points_file",
-    "list_data_files",
-]
-
-KINDS = ("part", "cell", "points", "model", "world")
-NONE = "(none)"  # the dropdown entry of an optional file left out
-_POINT_FOLDERS = {"points", "measured", "measurements", "scans"}
-_TABLES = (".csv", ".txt")
-_SCANS = (".pcd", ".xyz", ".xyzn", ".xyzrgb")
-_SKIP_DIRS = {"__pycache__", "node_modules", "krl", "rapid", "site-packages"}
-_MAX_FILES = 5000  # a data folder is a project folder, not a disk: stop listing beyond this
-_MAX_DEPTH = 5
-
-
-def is_points_file(path: Path) -> bool:
-    """Whether ``path`` is offered as measured points: a robomill point file (its first
-    line says so), a scan (PCD/XYZ), or a table or PLY inside a folder named points,
-    measured, measurements or scans."""
-    suffix = path.suffix.lower()
-    if suffix in _SCANS:
-        return True
-    in_folder = path.parent.name.lower() in _POINT_FOLDERS
-    if suffix == ".ply":
-        return in_folder
-    if suffix not in _TABLES:
-        return False
-    if in_folder:
-        return True
-    try:
-        with path.open("rb") as f:
-            return f.read(20).startswith(b"# robomill-points")
-    except OSError:
-        return False
-
-
-def _kind_of(path: Path) -> str | None:
-    name, parent, suffix = path.name.lower(), path.parent.name.lower(), path.suffix.lower()
-    if name == "part.toml":
-        return "part"
-    if suffix == ".toml":
-        for kind, folder in (("cell", "cells"), ("world", "worlds"), ("model", "models")):
-            if parent == folder or name.endswith(f"{kind}.toml"):
-                return kind
-        return None
-    return "points" if is_points_file(path) else None
-
-
-def list_data_files(dirs: Iterable[Path]) -> dict[str, list[Path]]:
-    """Files of every kind (:data:`KINDS`) under the folders ``dirs``, sorted; hidden
-    folders, caches and program exports are skipped, at most 5 levels deep."""
-    found: dict[str, list[Path]] = {k: [] for k in KINDS}
-    seen = 0
-    for root in dirs:
-        root = Path(root)
-        if not root.is_dir():
-            continue
-        for here, subdirs, files in os.walk(root):
-            depth = len(Path(here).relative_to(root).parts)
-            subdirs[:] = sorted(
-                d
-                for d in subdirs
-                if not d.startswith(".") and d not in _SKIP_DIRS and depth < _MAX_DEPTH
-            )
-            for name in sorted(files):
-                seen += 1
-                if seen > _MAX_FILES:
-                    break
-                p = Path(here) / name
-                kind = _kind_of(p)
-                if kind is not None and p.resolve() not in found[kind]:
-                    found[kind].append(p.resolve())
-    return {k: sorted(v) for k, v in found.items()}
-
-
-def diagnosis_backend():
-    """(module, None) with ``compensation.diagnose`` when it is installed, else (None, the
-    reason). Imported here, lazily, so the UI runs without it."""
-    try:
-        import compensation.diagnose as backend
-    except ModuleNotFoundError as exc:
-        if exc.name in ("compensation.diagnose",):
-            return None, "the diagnosis module (compensation.diagnose) is not installed yet"
-        return None, f"the diagnosis module could not be imported: {exc}"
-    except Exception as exc:  # a broken module must not stop the page
-        return None, f"the diagnosis module could not be imported: {type(exc).__name__}: {exc}"
-    return backend, None
-
-
-@dataclass(frozen=True)
-class Sources:
-    """The files the workspace works on (None: left out)."""
-
-    part: Path | None = None
-    cell: Path | None = None
-    points: Path | None = None
-    model: Path | None = None
-    world: Path | None = None
-
-
-@dataclass(frozen=True)
-class Iteration:
-    """One cut of the compensation loop as the page plots it; errors in mm (None where not
-    known: the truth exists only in a simulated world, the prediction only for a
-    compensated cut)."""
-
-    index: int
-    measured_mean_abs: float | None
-    measured_max_abs: float | None
-    truth_mean_abs: float | None = None
-    truth_max_abs: float | None = None
-    predicted_mean_abs: float | None = None
-    points_file: Path | None = None
-
+__all__ = ["Workspace"]
 
 # What has to be redone when a source changes (:meth:`Workspace._update` keeps the order).
 _DOWNSTREAM = {
@@ -161,10 +45,6 @@ _DOWNSTREAM = {
     "points": {"points", "measurement", "diagnosis"},
     "model": {"model", "diagnosis"},
 }
-
-
-class _Failed(Exception):
-    """An action stopped on a problem already put into the workspace's error."""
 
 
 @dataclass
@@ -209,8 +89,7 @@ class Workspace:
             self._jobs = queue.SimpleQueue()
             self._worker = threading.Thread(target=self._work, name="robomill-ui", daemon=True)
             self._worker.start()
-        self._extra: dict[str, list[Path]] = {k: [] for k in KINDS}
-        self._files: dict[str, list[Path]] = {k: [] for k in KINDS}
+        self._catalog = DataFiles(self.data_dirs)
         self._status = _Status()
         self.sources = Sources()
         self.part = None
@@ -282,10 +161,9 @@ class Workspace:
             self._status.progress = float(np.clip(progress, 0.0, 1.0))
         self._notify("status")
 
-    def _fail(self, message: str) -> None:
-        self._status.error = message
-        self._say(f"stopped: {message}")
-        raise _Failed(message)
+    @staticmethod
+    def _fail(message: str) -> None:
+        raise StepFailed(message)
 
     @contextmanager
     def _action(self, name: str):
@@ -302,9 +180,7 @@ class Workspace:
                 found = {str(w.message) for w in caught} | set(self._status.notes)
                 self._status.notes = sorted(found)
                 self._say("ready", 1.0)
-            except _Failed:
-                pass
-            except InputFileError as exc:
+            except (StepFailed, InputFileError) as exc:
                 self._status.error = str(exc)
                 self._say(f"stopped: {exc}")
             except Exception as exc:  # the page must show what happened, not die
@@ -353,67 +229,44 @@ class Workspace:
         self._jobs.put(None)
         self._worker.join(timeout)
 
-    # --- files -----------------------------------------------------------------------
+    # --- files (web.files.DataFiles over the data folders) ----------------------------
 
     def refresh_files(self) -> None:
         """List the data folders again (new exports and simulated points appear)."""
-        found = list_data_files(self.data_dirs)
-        for k in KINDS:
-            found[k] = sorted(set(found[k]) | set(self._extra[k]))
-        self._files = found
+        self._catalog.refresh()
         self._notify("files")
 
     def label(self, path: Path | None) -> str:
         """How a file is named in the page: relative to the data folder holding it (with
         that folder's name in front), else its full path."""
-        if path is None:
-            return NONE
-        for d in self.data_dirs:
-            try:
-                return str(Path(d.name) / Path(path).resolve().relative_to(d))
-            except ValueError:
-                continue
-        return str(path)
+        return self._catalog.label(path)
 
     def choices(self, kind: str) -> list[str]:
-        """Names of the files of ``kind`` the page offers (:data:`NONE` first for the
-        optional kinds)."""
-        names = [self.label(p) for p in self._files[kind]]
-        return names if kind in ("part", "cell") else [NONE, *names]
+        """Names of the files of ``kind`` the page offers (:data:`web.files.NONE` first for
+        the optional kinds)."""
+        return self._catalog.choices(kind)
 
     def resolve(self, kind: str, name: str | Path | None) -> Path | None:
         """The listed file called ``name`` (a name from :meth:`choices`, or a path that is in
         the lists); InputFileError for anything else, so no typed path is ever opened."""
-        if name is None or name == NONE:
-            return None
-        if isinstance(name, Path):
-            p = name.resolve()
-            if p in self._files[kind]:
-                return p
-        else:
-            for p in self._files[kind]:
-                if self.label(p) == name:
-                    return p
-        raise InputFileError(str(name), "", f"not one of the {kind} files of the data folders")
+        return self._catalog.resolve(kind, name)
 
     def allow(self, kind: str, path: str | Path) -> Path:
         """Add a file named on the command line to the ``kind`` list (it may lie outside the
         data folders) and return its resolved path."""
-        p = Path(path).resolve()
-        if p not in self._extra[kind]:
-            self._extra[kind].append(p)
-        self.refresh_files()
+        p = self._catalog.allow(kind, path)
+        self._notify("files")
         return p
 
     # --- actions ---------------------------------------------------------------------
 
     def load(self, **names) -> bool:
         """Choose files by kind (``part=``, ``cell=``, ``points=``, ``model=``,
-        ``world=``: names from :meth:`choices`, listed paths, or :data:`NONE`) and work out
-        what follows from them: the nominal path and robot program, the simulated cut
-        when no points are given but a world is, the measurement, the diagnosis. Only
-        what depends on a changed file is redone. Returns False (with :attr:`error` set)
-        on a problem."""
+        ``world=``: names from :meth:`choices`, listed paths, or :data:`web.files.NONE`)
+        and work out what follows from them: the nominal path and robot program, the
+        simulated cut when no points are given but a world is, the measurement, the
+        diagnosis. Only what depends on a changed file is redone. Returns False (with
+        :attr:`error` set) on a problem."""
         with self._action("loading"):
             bad = set(names) - set(KINDS)
             if bad:
@@ -470,7 +323,7 @@ class Workspace:
         if "cell" in todo or "part" in todo:
             self._load_cell()
         if "world" in todo:
-            from compensation.world import load_world
+            from compensation.sim.world import load_world
 
             self.world = None if s.world is None else load_world(s.world, self.part)
             self._notify("world")
@@ -496,30 +349,11 @@ class Workspace:
         key = tuple((str(p), p.stat().st_mtime_ns) for p in (self.sources.part, self.sources.cell))
         if key not in self._nominal_cache:
             self._nominal_cache.clear()  # one pair is enough to keep
-            self._nominal_cache[key] = self._plan_nominal()
+            self._nominal_cache[key] = pipeline.plan_nominal(
+                self.part, self.cell, self.sources, self._say
+            )
         self.nominal, self.nominal_ik, self.program = self._nominal_cache[key]
         self._notify("program")
-
-    def _plan_nominal(self):
-        """(ToolPath, PathIK, RobotProgram) of the nominal path of the part in the cell."""
-        from cam.plan import plan_tool_path
-        from cam.toolpath import ToolPathError
-        from robotprog.ik import IKError, solve_path
-        from robotprog.program import build_program
-
-        self._say("planning the nominal tool path", 0.08)
-        try:
-            nominal = plan_tool_path(self.part, check_grid=(40, 8))
-        except ToolPathError as exc:
-            self._fail(f"{self.sources.part}: surface: {exc}")
-        self._say("solving the robot program", 0.15)
-        cl = nominal.cl
-        try:
-            ik = solve_path(self.cell, cl.tip, cl.axis)
-            program = build_program(self.cell, cl, ik)
-        except (IKError, ValueError) as exc:
-            self._fail(f"{self.sources.cell}: {exc}")
-        return nominal, ik, program
 
     def _get_points(self) -> None:
         from metrology.importers import load_points
@@ -533,60 +367,34 @@ class Workspace:
         self._notify("points")
 
     def _simulate(self, program, k: int) -> None:
-        """Cut and probe a fresh blank with ``program`` in the world (seed + k, as the
-        closed loop does) and write its points into the output folder."""
-        from compensation.world import simulate
-        from metrology.points import write_points
-        from robotprog.ik import IKError
-
-        self._say(f"simulating cut {k} in world {self.world.name} (a few seconds)", 0.35)
-        try:
-            sim = simulate(self.part, self.cell, self.world, program, seed=self.world.seed + k)
-        except IKError as exc:
-            self._fail(f"{self.sources.cell}: {exc}")
-        except ValueError as exc:  # an effect that cannot act in this cell
-            self._fail(f"{self.sources.world}: {exc}")
-        folder = self.out_dir / self.part.name / "ui" / (f"iteration_{k}" if k else "")
-        self.points_file = write_points(folder / "points.csv", sim.points)
+        """Cut and probe a fresh blank with ``program`` in the world (cut k), its points
+        in the output folder (:func:`web.pipeline.simulate_cut`)."""
+        sim, self.points_file = pipeline.simulate_cut(
+            self.part, self.cell, self.world, program, k, self.out_dir, self.sources, self._say
+        )
         self.simulation, self.points = sim, sim.points
         self.refresh_files()
 
     def _measure(self) -> None:
-        from compensation.loop import COMPENSATION_PATCHES
-        from metrology.report import measure
-
         self.measurement = None
         if self.points is None:
             self._notify("measurement")
             return
-        self._say("aligning and decomposing the measured points", 0.75)
-        try:
-            # At most the loop's 2 x 2 patches: the field that is mirrored (see
-            # compensation.loop.COMPENSATION_PATCHES).
-            self.measurement = measure(self.part, self.points, max_patches=COMPENSATION_PATCHES)
-        except ValueError as exc:
-            self._fail(f"{self.points_file}: {exc}")
+        self.measurement = pipeline.measure_points(
+            self.part, self.points, self.points_file, self._say
+        )
         if not self.iterations:
             self.iterations = [self._iteration(0)]
         self._notify("measurement", "iterations")
 
     def _iteration(self, k: int, predicted: float | None = None) -> Iteration:
-        m = self.measurement
-        e = np.abs(m.error[m.valid])
-        truth = self.simulation.error_stats() if self.simulation is not None else None
-        return Iteration(
-            k,
-            float(e.mean()),
-            float(e.max()),
-            truth["mean_abs_mm"] if truth else None,
-            truth["max_abs_mm"] if truth else None,
-            predicted,
-            self.points_file,
+        return pipeline.iteration_of(
+            k, self.measurement, self.simulation, self.points_file, predicted
         )
 
     def _get_backend(self):
         if self._backend is None and self._backend_reason is None:
-            self._backend, self._backend_reason = diagnosis_backend()
+            self._backend, self._backend_reason = pipeline.diagnosis_backend()
         return self._backend
 
     @property
@@ -628,7 +436,7 @@ class Workspace:
             self.points,
             self.model,
             progress=self._progress,
-            **self._diagnosis_extras(backend),
+            **pipeline.diagnosis_extras(backend, self.program, self.measurement),
         )
         self.diagnosis = d
         label = "model: " + (", ".join(self.model.effects) or "no effects")
@@ -637,19 +445,6 @@ class Workspace:
         else:
             self.effect_history = [*self.effect_history, (change or label, float(d.rms))]
         self._notify("model", "diagnosis")
-
-    def _diagnosis_extras(self, backend) -> dict:
-        """What this workspace knows and the backend's ``diagnose`` can take beyond the
-        interface: the program that cut the part (a compensated one after an iteration)
-        and the measurement already made."""
-        import inspect
-
-        try:
-            params = inspect.signature(backend.diagnose).parameters
-        except (TypeError, ValueError):
-            return {}
-        known = {"program": self.program, "measurement": self.measurement}
-        return {k: v for k, v in known.items() if k in params and v is not None}
 
     def diagnose(self) -> bool:
         """Diagnose the current model against the measurement again."""
@@ -682,37 +477,22 @@ class Workspace:
         return False
 
     def _plan_compensation(self):
-        """The compensated path and program for the measured part: the mirror of the
-        systematic fields so far plus the measured one (over the probed region), cut in
-        the nominal path's arm configuration, as the closed loop does."""
-        from compensation.loop import same_configuration
-        from compensation.mirror import compensate_path
-        from robotprog.ik import IKError, solve_path
-        from robotprog.program import build_program
-
+        """(CompensatedPath, RobotProgram, PathIK) for the measured part, planned once per
+        measurement (:func:`web.pipeline.plan_compensation`)."""
         if self.pending is not None:
             return self.pending
-        m = self.measurement
-        if m is None:
+        if self.measurement is None:
             self._fail("measure a part first")
-        fields = (*self._fields, m.decomposition.field)
-
-        def total(u, v):
-            return sum(f(u, v) for f in fields)
-
-        ok = m.valid
-        region = ((m.u[ok].min(), m.u[ok].max()), (m.v[ok].min(), m.v[ok].max()))
-        self._say("fitting the compensated tool path", 0.2)
-        comp = compensate_path(self.part, total, self.nominal, region=region)
-        cl = comp.path.cl
-        phi, q0 = same_configuration(self.nominal.cl, self.nominal_ik, cl)
-        self._say("solving the compensated robot program", 0.4)
-        try:
-            sol = solve_path(self.cell, cl.tip, cl.axis, phi=phi, q0=q0)
-            program = build_program(self.cell, cl, sol)
-        except (IKError, ValueError) as exc:
-            self._fail(f"{self.sources.cell}: compensated path: {exc}")
-        self.pending = (comp, program, sol)
+        self.pending = pipeline.plan_compensation(
+            self.part,
+            self.cell,
+            self.nominal,
+            self.nominal_ik,
+            self._fields,
+            self.measurement,
+            self.sources.cell,
+            self._say,
+        )
         return self.pending
 
     def compensate(self) -> bool:
@@ -759,55 +539,25 @@ class Workspace:
         return False
 
     def export(self) -> list[Path]:
-        """Write the compensated program (CL, joints CSV, KRL, RAPID, reachability report)
-        and the reports (measurement, compensation) into OUT/<part>/ui-export/; returns
-        the files (empty on a problem)."""
+        """Write the compensated program (CL, joints CSV, KRL, RAPID, reachability report),
+        the reports (measurement, compensation) and the iterations into
+        OUT/<part>/ui-export/ (:func:`web.pipeline.write_export`); returns the files
+        (empty on a problem)."""
         with self._action("exporting"):
-            from cam.cl import write_cl
-            from compensation.report import write_part_report
-            from metrology.report import write_measure_report
-            from robotprog.export import write_joint_csv, write_krl, write_rapid
-            from robotprog.report import write_program_report
-
             if self.measurement is None:
                 self._fail("measure a part first")
-            comp, program, sol = self._plan_compensation()
+            planned = self._plan_compensation()
             self._say("writing the program and the reports", 0.7)
             out = self.out_dir / self.part.name / "ui-export"
-            name = self.part.name.replace("-", "_")
             source = self.label(self.points_file) if self.points_file else "simulated"
-            files = write_measure_report(self.part, self.measurement, out, self.tolerance)
-            files.append(
-                write_cl(out / "compensated_cl.csv", comp.path.cl, {"compensated": source})
+            files = pipeline.write_export(
+                out, self.part, self.measurement, planned, source, self.tolerance, self.iterations
             )
-            files.append(write_joint_csv(out / "joints.csv", program))
-            files += write_krl(out / "krl", program, name, 2000)
-            files.append(write_rapid(out / "rapid" / f"{name}.mod", program, name, 2000))
-            files += write_program_report(out, program, sol)
-            files += write_part_report(out, self.part, self.measurement, comp, source)
-            files.append(self._write_iterations(out))
             self.exported = files
             self.refresh_files()
             self._notify("export")
             return files
         return []
-
-    def _write_iterations(self, out: Path) -> Path:
-        from cam import atomic
-
-        def mm(x):
-            return "" if x is None else f"{x:.6f}"
-
-        rows = [
-            "iteration,measured_mean_abs_mm,measured_max_abs_mm,truth_mean_abs_mm,"
-            "truth_max_abs_mm,predicted_mean_abs_mm"
-        ]
-        for it in self.iterations:
-            rows.append(
-                f"{it.index},{mm(it.measured_mean_abs)},{mm(it.measured_max_abs)},"
-                f"{mm(it.truth_mean_abs)},{mm(it.truth_max_abs)},{mm(it.predicted_mean_abs)}"
-            )
-        return atomic.write_text(out / "iterations.csv", "\n".join(rows) + "\n")
 
     def set_tolerance(self, tolerance: float) -> None:
         """The tolerance band (mm) of the colour bar and the exported plots."""

@@ -1,4 +1,5 @@
-"""Physical error effects: estimator-style components shared by worlds and models."""
+"""Physical error effects: estimator-style components shared by worlds and models, and the
+bounded least-squares estimator that fits them (:mod:`.solver`)."""
 
 from compensation.effects.base import (
     STAGES,
@@ -16,8 +17,10 @@ from compensation.effects.library import (
     SpindleTilt,
     ThermalDrift,
     ToolWear,
+    smooth_noise,
 )
-from compensation.effects.process import CuttingForce, ToolBending
+from compensation.effects.process import CuttingForce, ToolBending, average_forces
+from compensation.effects.solver import BoundedGLS, parameter_covariance, prior_precision
 from robotprog.execution import Engagement, ExecutionContext, compose_poses
 
 EFFECTS = (
@@ -36,6 +39,7 @@ EFFECTS = (
 __all__ = [
     "EFFECTS",
     "STAGES",
+    "BoundedGLS",
     "CuttingForce",
     "Effect",
     "Engagement",
@@ -51,6 +55,10 @@ __all__ = [
     "ThermalDrift",
     "ToolBending",
     "ToolWear",
+    "average_forces",
     "compose_poses",
+    "parameter_covariance",
+    "prior_precision",
+    "smooth_noise",
     "twist_of_point_motion",
 ]

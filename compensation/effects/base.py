@@ -12,7 +12,8 @@ on, and maps a parameter vector to its deviation along a robot program:
 ``design_matrix`` is the sensitivity of the flattened deviation to the parameters at a
 parameter vector (exact for effects linear in their parameters, finite differences by
 default otherwise). The base class supplies ``fit`` (bounded least squares on an observed
-deviation) and ``predict``; settings live in ``__init__``, learned values end in ``_``.
+deviation, :mod:`compensation.effects.solver`) and ``predict``; settings live in
+``__init__``, learned values end in ``_``.
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
-from scipy.optimize import least_squares, lsq_linear
 
+from compensation.effects.solver import BoundedGLS
 from robotprog.execution import Engagement, ExecutionContext, compose_poses
 
 __all__ = [
@@ -119,26 +120,25 @@ class Effect(ABC):
 
     def fit(self, ctx: ExecutionContext, observed: np.ndarray) -> Effect:
         """Fit the parameters to an observed deviation (same shape as :meth:`deviation`),
-        within the bounds; sets ``coef_``, ``residual_rms_`` and ``fit_status_``."""
+        within the bounds (:class:`~compensation.effects.solver.BoundedGLS`, white noise);
+        sets ``coef_``, ``residual_rms_`` and ``fit_status_``."""
         y = np.asarray(observed, float).ravel()
         lo, hi = self.bounds
         if self.linear:
-            D = self.design_matrix(ctx, np.zeros(len(self.params)))
-            offset = self.deviation(ctx, np.zeros(len(self.params))).ravel()
-            res = lsq_linear(D, y - offset, bounds=(lo, hi))
-            self.coef_, ok, msg = res.x, res.success, res.message
+            zero = np.zeros(len(self.params))
+            D = self.design_matrix(ctx, zero)
+            est = BoundedGLS(lo, hi).fit(D, y - self.deviation(ctx, zero).ravel())
         else:
-            x0 = np.clip(self.theta, lo, hi)
-            res = least_squares(
-                lambda th: self.deviation(ctx, th).ravel() - y,
-                x0,
-                jac=lambda th: self.design_matrix(ctx, th),
-                bounds=(lo, hi),
+            est = BoundedGLS(lo, hi, starts=(self.theta,)).fit(
+                np.zeros((y.size, 0)),
+                y,
+                signature=lambda th: self.deviation(ctx, th).ravel(),
+                jacobian=lambda th: self.design_matrix(ctx, th),
             )
-            self.coef_, ok, msg = res.x, res.success, res.message
+        self.coef_ = est.coef_
         r = self.deviation(ctx, self.coef_).ravel() - y
         self.residual_rms_ = float(np.sqrt(np.mean(r**2)))
-        self.fit_status_ = ("SUCCESS" if ok else "FAILURE", str(msg))
+        self.fit_status_ = ("SUCCESS" if est.success_ else "FAILURE", est.message_)
         return self
 
     def predict(self, ctx: ExecutionContext) -> np.ndarray:

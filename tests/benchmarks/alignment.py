@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import update_docs
 from tests.reference import icp_target, point_to_plane_icp
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=list(PLANS), choices=list(PLANS))
     ap.add_argument("--peer-max", type=int, default=1_000_000, help="largest size for ICP")
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     args = ap.parse_args(argv)
 
     from cam.part import load_part
@@ -146,8 +146,8 @@ def main(argv: list[str] | None = None) -> None:
             )
     table = _table(rows, len(target.points), chord)
     print(table)
-    if args.update_readme:
-        update_readme("alignment", table)
+    if args.update_docs:
+        update_docs("alignment", table)
 
 
 def _table(rows: list[dict], target_points: int, chord: float) -> str:

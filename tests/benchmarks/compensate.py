@@ -22,7 +22,7 @@ import time
 import warnings
 from pathlib import Path
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import update_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 PART = ROOT / "samples" / "xiong2020-blade" / "part.toml"
@@ -48,7 +48,7 @@ print(row["status"], t1 - t0, t2 - t1, t3 - t2)
 def _point_files(n: int, out: Path) -> list[Path]:
     from cam.part import load_part
     from cam.plan import plan_tool_path
-    from compensation.world import load_world, simulate
+    from compensation.sim import load_world, simulate
     from metrology.points import write_points
     from robotprog.cell import load_cell
     from robotprog.ik import solve_path
@@ -71,7 +71,7 @@ def _point_files(n: int, out: Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--files", type=int, default=8, help="point files in the batch")
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     args = ap.parse_args(argv)
 
     from compensation.batch import run_batch
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
             failed = [r for r in res.rows if r["status"] != "ok"]
             print(f"batch --jobs {jobs}: {runs[jobs]:.1f} s, {len(failed)} failed", flush=True)
     from cam.part import load_part
-    from compensation.world import load_world
+    from compensation.sim import load_world
 
     datum = 3 * load_world(WORLD, load_part(PART)).datum_points  # three faces
     table = "\n".join(
@@ -124,8 +124,8 @@ def main(argv: list[str] | None = None) -> None:
         ]
     )
     print(table)
-    if args.update_readme:
-        update_readme("compensate", table)
+    if args.update_docs:
+        update_docs("compensate", table)
 
 
 if __name__ == "__main__":

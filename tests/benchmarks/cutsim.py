@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import update_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grids", nargs="+", default=["200x50", "1000x100", "2000x500"])
     ap.add_argument("--peer-max", type=int, default=10_000)
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     args = ap.parse_args(argv)
 
     from cam.cutsim import simulate_cut
@@ -63,8 +63,8 @@ def main(argv: list[str] | None = None) -> None:
         print(lines[-1], flush=True)
     table = "\n".join(lines)
     print(table)
-    if args.update_readme:
-        update_readme("cutsim", table)
+    if args.update_docs:
+        update_docs("cutsim", table)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Benchmark: systematic/random decomposition with the residual-corrected Moran test.
 
-Run on demand (``python -m tests.benchmarks.decompose``; ``--update-readme`` writes the table
-between the README's ``bench:decompose`` markers). Points on the xiong2020 blade: the
+Run on demand (``python -m tests.benchmarks.decompose``; ``--update-docs`` writes the table
+between docs/performance.md's ``bench:decompose`` markers). Points on the xiong2020 blade: the
 paper's 25 x 7 tracker grid for 175 points, uniformly scattered foot points inside the same
 inset region above; error = a smooth systematic field (tilt, bow, twist) + white noise of
 0.02 mm, or with ``--field wavy`` three periods along u (several refinements). Weights over
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import update_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 PART = ROOT / "samples" / "xiong2020-blade" / "part.toml"
@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[175, 10_000, 1_000_000])
     ap.add_argument("--field", choices=["smooth", "wavy"], default="smooth")
     ap.add_argument("--peer-max", type=int, default=1_000_000)
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     ap.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -160,8 +160,8 @@ def main(argv: list[str] | None = None) -> None:
         print(n, json.dumps(r), json.dumps(p), flush=True)
     table = _table(rows, args.field)
     print(table)
-    if args.update_readme:
-        update_readme("decompose", table)
+    if args.update_docs:
+        update_docs("decompose", table)
 
 
 def _table(rows, field: str) -> str:

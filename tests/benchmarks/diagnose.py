@@ -30,11 +30,12 @@ def _plan(n: int) -> tuple[int, int]:
 
 def run(n: int) -> dict:
     from cam.part import load_part
-    from compensation.diagnose import diagnose, nominal_program
+    from compensation.diagnose import diagnose
     from compensation.effects import PathRepeatability, SpindleRunout
     from compensation.model import build_effects, load_model
-    from compensation.world import WorldEffect, load_world, simulate
+    from compensation.sim import WorldEffect, load_world, simulate
     from robotprog.cell import load_cell
+    from robotprog.program import nominal_program
 
     part = load_part(ROOT / "samples/xiong2020-blade/part.toml")
     cell = load_cell(ROOT / "samples/cells/kr210-flank.toml")
@@ -69,7 +70,7 @@ def run(n: int) -> dict:
         "diagnose_s": round(t_diag, 2),
         "full_simulation_s": round(t_full, 2),
         "stages_s": d.timings,
-        "top": d.candidates[0]["name"] if d.candidates else None,
+        "top": d.candidates[0].name if d.candidates else None,
         "verdict": d.verdict[:80],
         "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
     }
@@ -78,7 +79,7 @@ def run(n: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, nargs="+", default=[175, 100_000])
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     args = ap.parse_args()
     rows = []
     for n in args.points:
@@ -102,7 +103,7 @@ def main() -> None:
     lines.append(f"Measured on {rows[0]['machine']} (`python -m tests.benchmarks.diagnose`).")
     from tests.benchmarks.readme import publish
 
-    publish("diagnose", "\n".join(lines), args.update_readme)
+    publish("diagnose", "\n".join(lines), args.update_docs)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import update_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 PART = ROOT / "samples" / "xiong2020-blade" / "part.toml"
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000, 1000000])
     ap.add_argument("--peer-max", type=int, default=1000000, help="largest size for trimesh")
     ap.add_argument("--reference-points", type=int, default=1000)
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     ap.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -173,8 +173,8 @@ def main(argv: list[str] | None = None) -> None:
                     )
     table = _table(rows)
     print(table)
-    if args.update_readme:
-        update_readme("distance", table)
+    if args.update_docs:
+        update_docs("distance", table)
 
 
 def _reference(s, X):

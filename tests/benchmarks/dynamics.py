@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import update_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -29,7 +29,7 @@ def _deviation_um(T: np.ndarray, T_nominal: np.ndarray) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     args = ap.parse_args(argv)
 
     from cam.part import load_part
@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> None:
     ]
     table = "\n".join(lines)
     print(table)
-    if args.update_readme:
-        update_readme("dynamics", table)
+    if args.update_docs:
+        update_docs("dynamics", table)
 
 
 if __name__ == "__main__":

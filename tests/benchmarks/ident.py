@@ -1,8 +1,8 @@
 """Benchmark: system identification on the two-mass plant (15 Hz resonance, 1 kHz).
 
 Run on demand (``python -m tests.benchmarks.ident``; prints a Markdown table; with
-``--update-readme`` it writes the table between the README's ``bench:ident`` markers, which
-the README must carry). White input, 2 % white output noise, seeded by the record length.
+``--update-docs`` it writes the table between docs/performance.md's ``bench:ident`` markers, which
+docs/performance.md must carry). White input, 2 % white output noise, seeded by the record length.
 For each length: our :func:`robotprog.ident.n4sid` against nfoursid's ``NFourSID`` (the
 same horizon and order), both timed, with the error of the identified resonance (frequency
 and damping ratio) against the true one; then ARX(3, 3, 1), the plain FIR and the TC-kernel
@@ -112,14 +112,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--horizon", type=int, default=30)
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--no-peer", action="store_true", help="skip nfoursid")
-    p.add_argument("--update-readme", action="store_true")
+    p.add_argument("--update-docs", action="store_true")
     args = p.parse_args(argv)
     table = run(args.sizes, args.horizon, args.repeat, not args.no_peer)
     print(table)
-    if args.update_readme:
-        from tests.benchmarks.readme import update_readme
+    if args.update_docs:
+        from tests.benchmarks.readme import update_docs
 
-        update_readme("ident", table)
+        update_docs("ident", table)
 
 
 if __name__ == "__main__":

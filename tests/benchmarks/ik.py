@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import update_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000])
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     args = ap.parse_args(argv)
 
     import warnings
@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> None:
         print(lines[-1], flush=True)
     table = "\n".join(lines)
     print(table)
-    if args.update_readme:
-        update_readme("ik", table)
+    if args.update_docs:
+        update_docs("ik", table)
 
 
 if __name__ == "__main__":

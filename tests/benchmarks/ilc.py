@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import update_docs
 
 DT = 0.004
 
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--sizes", nargs="+", type=int, default=sizes)
     ap.add_argument("--dense-max", type=int, default=4000)
     ap.add_argument("--riccati-max", type=int, default=100_000)
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     args = ap.parse_args(argv)
 
     from robotprog.ilc import ZeroPhaseLowpass, convergence_factor, norm_optimal
@@ -127,8 +127,8 @@ def main(argv: list[str] | None = None) -> None:
         )
     table = "\n".join(lines)
     print(table)
-    if args.update_readme:
-        update_readme("ilc", table)
+    if args.update_docs:
+        update_docs("ilc", table)
 
 
 if __name__ == "__main__":

@@ -1,22 +1,22 @@
-"""Write a benchmark's table between its markers in the README."""
+"""Write a benchmark's table between its markers in docs/performance.md."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+PERFORMANCE = Path(__file__).resolve().parents[2] / "docs" / "performance.md"
 
 
-def update_readme(name: str, table: str) -> None:
+def update_docs(name: str, table: str) -> None:
     """Replace what stands between ``<!-- bench:NAME:start -->`` and its end marker."""
     start, end = f"<!-- bench:{name}:start -->", f"<!-- bench:{name}:end -->"
-    text = README.read_text()
+    text = PERFORMANCE.read_text()
     i, j = text.index(start) + len(start), text.index(end)
-    README.write_text(text[:i] + "\n" + table + "\n" + text[j:])
+    PERFORMANCE.write_text(text[:i] + "\n" + table + "\n" + text[j:])
 
 
 def publish(name: str, table: str, update: bool) -> None:
-    """Print a benchmark's table and, when ``update``, write it into the README."""
+    """Print a benchmark's table and, when ``update``, write it into docs/performance.md."""
     print(table)
     if update:
-        update_readme(name, table)
+        update_docs(name, table)

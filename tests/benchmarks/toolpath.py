@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
     ap.add_argument("--peer-max", type=int, default=100_000)
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     args = ap.parse_args(argv)
 
     import cam.toolpath as tp_mod
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> None:
         print(lines[-1], flush=True)
     lines.append("")
     lines.append(f"Envelope check of the xiong2020-blade path: {len(t)} interpolated poses.")
-    publish("toolpath", "\n".join(lines), args.update_readme)
+    publish("toolpath", "\n".join(lines), args.update_docs)
 
 
 if __name__ == "__main__":

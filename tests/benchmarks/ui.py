@@ -1,7 +1,7 @@
 """Benchmark: how fast the browser UI starts and recolours.
 
-Run on demand (``python -m tests.benchmarks.ui``; ``--update-readme`` writes the table
-between the README's ``bench:ui`` markers). Needs Debian's chromium (``make test``
+Run on demand (``python -m tests.benchmarks.ui``; ``--update-docs`` writes the table
+between docs/performance.md's ``bench:ui`` markers). Needs Debian's chromium (``make test``
 installs it), driven headless by Playwright with the flags of tests/test_browser.py.
 
 1. ``robomill ui`` as a subprocess on the bundled sample (free port, fresh output folder):
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.benchmarks.readme import update_readme
+from tests.benchmarks.readme import update_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 FLAGS = [
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--runs", type=int, default=3, help="launches of robomill ui (best kept)")
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--recolours", type=int, default=5, help="recolours (median kept)")
-    ap.add_argument("--update-readme", action="store_true")
+    ap.add_argument("--update-docs", action="store_true")
     args = ap.parse_args(argv)
 
     from playwright.sync_api import sync_playwright
@@ -224,8 +224,8 @@ def main(argv: list[str] | None = None) -> None:
     ]
     table = "\n".join(lines)
     print(table)
-    if args.update_readme:
-        update_readme("ui", table)
+    if args.update_docs:
+        update_docs("ui", table)
 
 
 if __name__ == "__main__":

@@ -1,145 +1,32 @@
-"""Simulated worlds (``world.toml``, schema ``robomill-world`` v1) and :func:`simulate`.
+"""Machining a part in a simulated world and measuring it: :func:`machine`,
+:func:`simulate`, :class:`Simulation` and :func:`write_simulation`.
 
-A world is a list of physical effects with their true parameter values (some of them
-hidden from the user's model), one master seed for everything random, a laser tracker pose
-and a probing plan. :func:`simulate` machines a part in it (tool path, IK, program,
-quasi-static execution, N-buffer cut) and measures it with the simulated tracker, giving
-what a real cell would give (``points.csv``) and, separately, the truth. Units: mm, s.
+:func:`simulate` machines a fresh blank (tool path, IK, program, quasi-static execution,
+N-buffer cut) and measures it with the world's tracker, giving what a real cell would give
+(``points.csv``) and, separately, the truth. Units: mm, s; the points are in the tracker
+frame. The method: docs/methods/worlds.md.
 """
 
 from __future__ import annotations
 
-import inspect
 import json
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from cam import atomic, se3
 from cam.cutsim import CutResult, simulate_cut
 from cam.errormap import draw_error_map, error_csv, error_mesh, png_bytes
-from cam.errors import InputFileError, check_header, line_of_key, read_toml
 from cam.part import Part
-from cam.plan import plan_tool_path
-from compensation.effects import EFFECTS, Effect
+from compensation.sim.world import World, reseeded
 from metrology.points import PointSet, write_points
-from metrology.tracker import Tracker, sampling_grid
-from robotprog.cell import Cell, read_pose
+from metrology.tracker import sampling_grid
+from robotprog.cell import Cell
 from robotprog.execution import Execution, execute
-from robotprog.ik import solve_path
-from robotprog.program import build_program
+from robotprog.program import nominal_program
 
-__all__ = [
-    "World",
-    "WorldEffect",
-    "load_world",
-    "machine",
-    "reseeded",
-    "simulate",
-    "write_simulation",
-]
-
-WORLD_SCHEMA = "robomill-world"
-_BY_NAME = {cls.__name__: cls for cls in EFFECTS}
-
-
-@dataclass(frozen=True)
-class WorldEffect:
-    effect: Effect
-    hidden: bool
-
-
-@dataclass(frozen=True, eq=False)
-class World:
-    """effects (in order), seed, tracker, probing plan (n_u, n_v), datum points per plane,
-    and the dexel grid of the cut simulation."""
-
-    name: str
-    effects: tuple[WorldEffect, ...]
-    seed: int
-    tracker: Tracker
-    plan: tuple[int, int]
-    datum_points: int
-    dexels: tuple[int, int]
-    path: Path | None = None
-
-
-def _effect(path: Path, text: str, index: int, table: dict, seed: int, part: Part) -> WorldEffect:
-    kind = table.get("type")
-    if kind not in _BY_NAME:
-        raise InputFileError(
-            path,
-            f"effect[{index}].type",
-            f"must be one of {', '.join(sorted(_BY_NAME))}; got {kind!r}",
-            line_of_key(text, "effect", "type", index),
-        )
-    cls = _BY_NAME[kind]
-    kwargs = {k: v for k, v in table.items() if k not in ("type", "hidden")}
-    if "seed" in inspect.signature(cls.__init__).parameters and "seed" not in kwargs:
-        kwargs["seed"] = seed * 1000 + index  # a stream of its own for every random effect
-    try:
-        eff = (
-            cls.from_material(part.material, **kwargs)
-            if kind == "CuttingForce" and not set(kwargs) & {p.name for p in cls.params}
-            else cls(**kwargs)
-        )
-    except TypeError as exc:
-        raise InputFileError(
-            path, f"effect[{index}]", str(exc), line_of_key(text, "effect", None, index)
-        ) from None
-    for p in cls.params:
-        v = eff.values.get(p.name, p.default)
-        if not p.bounds[0] <= v <= p.bounds[1]:
-            raise InputFileError(
-                path,
-                f"effect[{index}].{p.name}",
-                f"{v} {p.unit} is outside [{p.bounds[0]}, {p.bounds[1]}]",
-                line_of_key(text, "effect", p.name, index),
-            )
-    return WorldEffect(eff, bool(table.get("hidden", False)))
-
-
-def load_world(path: str | Path, part: Part) -> World:
-    """Read a world file for ``part`` (a CuttingForce without coefficients takes the part
-    file's material). InputFileError names the file, line and field of any problem."""
-    path = Path(path)
-    text, data = read_toml(path)
-    allowed = {"format", "version", "name", "description", "seed", "effect", "tracker", "sampling"}
-    check_header(path, text, data, WORLD_SCHEMA, allowed)
-    seed = data.get("seed")
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise InputFileError(
-            path,
-            "seed",
-            "needs a whole number >= 0 (seeds all noise)",
-            line_of_key(text, "", "seed"),
-        )
-    effects = tuple(
-        _effect(path, text, i, t, seed, part) for i, t in enumerate(data.get("effect", []))
-    )
-    extras = ("outlier_rate", "probe_radius", "probe_accuracy", "dt")
-    tr = data.get("tracker")
-    T = (
-        read_pose(path, text, data, "tracker", extras)
-        if tr is not None
-        else se3.from_rotation_translation(
-            Rotation.from_euler("z", 135, degrees=True).as_matrix(), [2500.0, -1500.0, 400.0]
-        )
-    )
-    extra = {k: float(tr[k]) for k in extras if tr and k in tr}
-    s = data.get("sampling", {})
-    return World(
-        name=str(data.get("name", path.stem)),
-        effects=effects,
-        seed=seed,
-        tracker=Tracker(T, **extra),
-        plan=(int(s.get("n_u", 25)), int(s.get("n_v", 7))),
-        datum_points=int(s.get("datum_points", 6)),
-        dexels=(int(s.get("dexels_u", 200)), int(s.get("dexels_v", 30))),
-        path=path,
-    )
+__all__ = ["Simulation", "machine", "simulate", "write_simulation"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,21 +86,6 @@ def _datum_points(part: Part, n: int) -> tuple[list[str], np.ndarray, np.ndarray
     return feats, np.vstack(pts), np.vstack(nrm)
 
 
-def reseeded(world: World, seed: int) -> World:
-    """The same world with another master seed: the tracker noise and every random
-    effect's stream change (as ``load_world`` derives them), the rest stays."""
-    import copy
-
-    effects = []
-    for i, w in enumerate(world.effects):
-        eff = w.effect
-        if hasattr(eff, "seed"):
-            eff = copy.copy(eff)
-            eff.seed = seed * 1000 + i
-        effects.append(WorldEffect(eff, w.hidden))
-    return replace(world, seed=seed, effects=tuple(effects))
-
-
 def machine(part: Part, program, effects, dexels) -> tuple[Execution, CutResult]:
     """Execute ``program`` under ``effects`` and simulate the cut of a fresh blank on a
     ``dexels`` (n_u, n_v) grid: (execution, cut)."""
@@ -239,8 +111,7 @@ def simulate(part: Part, cell: Cell, world: World, program=None, seed: int | Non
     if seed is not None:
         world = reseeded(world, seed)
     if program is None:
-        cl = plan_tool_path(part, check_grid=(40, 8)).cl
-        program = build_program(cell, cl, solve_path(cell, cl.tip, cl.axis))
+        program = nominal_program(part, cell)
     run, cut = machine(part, program, [w.effect for w in world.effects], world.dexels)
     # Contact points of the probing plan on the machined surface (the error field between
     # dexels is bilinear), and on the datum planes; world frame for the tracker.

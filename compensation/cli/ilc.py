@@ -8,7 +8,14 @@ import click
 import numpy as np
 
 from cam.errors import InputFileError
-from compensation.cli_options import cell_option, out_option
+from compensation.cli.options import (
+    DEFAULT_WORLD,
+    cell_option,
+    out_option,
+    part_argument,
+    setting,
+    world_option,
+)
 
 __all__ = ["ilc", "program_head"]
 
@@ -24,28 +31,38 @@ def program_head(program, duration: float | None):
     return RobotProgram(p.t[:k], p.q[:k], p.feed[:k], p.cl_index[:k], p.cell, p.cl)
 
 
+def _print_ilc(run, method: str) -> None:
+    """The ILC run's table: measured and true error per iteration, the kept iteration."""
+    unit = "rad" if method == "els" else "mm"
+    click.echo(f"  it  measured RMS {unit}  max {unit}  per axis RMS  |  true RMS mm  max mm")
+    for row, hrec in zip(run.table(), run.result.history, strict=True):
+        axes = " ".join(f"{v:.3g}" for v in hrec.rms_axis)
+        click.echo(
+            f"  {hrec.iteration:2d}  {hrec.rms:.4g}  {hrec.max:.4g}  [{axes}]  |  "
+            f"{row['true_rms_mm']:.4f}  {row['true_max_mm']:.4f}"
+        )
+    click.echo(f"  {run.result.status}: {run.result.message}; kept iteration {run.result.best}")
+    conv = run.models.get("convergence_factor")
+    if conv:
+        click.echo(
+            f"  sigma_max(Q (I - L G)) on the identified model: {conv['sigma_max']:.4f} "
+            f"({'monotone' if conv['monotone'] else 'not shown monotone'})"
+        )
+
+
 @click.command()
-@click.argument("part", type=click.Path(dir_okay=False, path_type=Path))
-@cell_option
-@click.option(
-    "--world",
-    "world_file",
-    type=click.Path(dir_okay=False, path_type=Path),
-    default=None,
-    help="World file (default: samples/worlds/default.toml).",
-)
-@click.option(
+@part_argument
+@cell_option()
+@world_option("World file (default: samples/worlds/default.toml).")
+@setting(
     "--method",
     type=click.Choice(["armside", "force", "norm-optimal", "els"]),
     default="armside",
-    show_default=True,
-    help="ILC law (see compensation.ilc_run.run_method).",
+    help="ILC law (see compensation.sim.ilc.run_method).",
 )
-@click.option("--iterations", type=click.IntRange(1, 30), default=3, show_default=True)
+@setting("--iterations", type=click.IntRange(1, 30), default=3)
 @click.option("--q-cutoff", type=float, default=None, help="Q filter cut-off, Hz.")
-@click.option(
-    "--els-h", "h", type=float, default=1000.0, show_default=True, help="ELS regularisation h."
-)
+@setting("--els-h", "h", type=float, default=1000.0, help="ELS regularisation h.")
 @click.option(
     "--duration", type=float, default=None, help="Learn on the program's first seconds only."
 )
@@ -54,20 +71,17 @@ def ilc(part, cell_file, world_file, method, iterations, q_cutoff, h, duration, 
     """Offline ILC of the part's program on the dynamic robot model in a simulated world:
     error per iteration, plots, and the corrected program files."""
     from cam.part import load_part
-    from cam.plan import plan_tool_path
-    from compensation.cli import DEFAULT_WORLD
-    from compensation.ilc_run import ilc_setup, run_method, write_ilc
-    from compensation.world import load_world
+    from compensation.sim import ilc_setup, load_world, run_method, write_ilc
     from robotprog.cell import load_cell
-    from robotprog.ik import IKError, solve_path
-    from robotprog.program import build_program
+    from robotprog.export import program_name
+    from robotprog.ik import IKError
+    from robotprog.program import nominal_program
 
     p = load_part(part)
     cell = load_cell(cell_file)
     world = load_world(world_file or DEFAULT_WORLD, p)
-    cl = plan_tool_path(p, check_grid=(40, 8)).cl
     try:
-        prog = build_program(cell, cl, solve_path(cell, cl.tip, cl.axis))
+        prog = nominal_program(p, cell)
     except IKError as exc:
         raise InputFileError(cell_file, "", str(exc)) from None
     prog = program_head(prog, duration)
@@ -83,26 +97,12 @@ def ilc(part, cell_file, world_file, method, iterations, q_cutoff, h, duration, 
             progress=lambda msg: bar.update(1),
         )
     out = out_dir / p.name / f"ilc-{method}"
-    files = write_ilc(run, out, p.name.replace("-", "_"))
-    unit = "rad" if method == "els" else "mm"
+    files = write_ilc(run, out, program_name(p.name))
     click.echo(
         f"{method} ILC of {p.name} on {cell.robot.name} in world {world.name}: "
         f"{len(prog)} samples, {prog.t[-1]:.2f} s"
     )
-    click.echo(f"  it  measured RMS {unit}  max {unit}  per axis RMS  |  true RMS mm  max mm")
-    for row, hrec in zip(run.table(), run.result.history, strict=True):
-        axes = " ".join(f"{v:.3g}" for v in hrec.rms_axis)
-        click.echo(
-            f"  {hrec.iteration:2d}  {hrec.rms:.4g}  {hrec.max:.4g}  [{axes}]  |  "
-            f"{row['true_rms_mm']:.4f}  {row['true_max_mm']:.4f}"
-        )
-    click.echo(f"  {run.result.status}: {run.result.message}; kept iteration {run.result.best}")
-    conv = run.models.get("convergence_factor")
-    if conv:
-        click.echo(
-            f"  sigma_max(Q (I - L G)) on the identified model: {conv['sigma_max']:.4f} "
-            f"({'monotone' if conv['monotone'] else 'not shown monotone'})"
-        )
+    _print_ilc(run, method)
     for f in files:
         if f.suffix != ".dat":
             click.echo(f"  wrote           {f}")

@@ -23,11 +23,18 @@ import numpy as np
 
 from cam import atomic
 from cam.errors import InputFileError
-from compensation.cli_options import out_option
+from compensation.cli.base import shown
+from compensation.cli.options import (
+    DEFAULT_WORLD,
+    cell_option,
+    out_option,
+    part_argument,
+    setting,
+    world_option,
+)
 
 __all__ = ["track", "track_scenario"]
 
-_file = click.Path(dir_okay=False, path_type=Path)
 _AXES = ("x", "y", "z")
 
 
@@ -139,63 +146,18 @@ def _csv(t, errors) -> str:
     )
 
 
-@click.command("track")
-@click.argument("part", type=_file)
-@click.option("--cell", "cell_file", type=_file, required=True, help="Cell file.")
-@click.option(
-    "--world", "world_file", type=_file, default=None, help="World file (default: default.toml)."
-)
-@click.option("--mode", type=click.Choice(["3dof", "6dof"]), default="6dof", show_default=True)
-@click.option(
-    "--gain",
-    type=click.FloatRange(min=0.0, max=20.0),
-    default=4.0,
-    show_default=True,
-    help="Integral gain K_INT, 1/s (the paper: 1 to 6).",
-)
-@click.option(
-    "--settle",
-    type=click.FloatRange(min=0.0),
-    default=1.0,
-    show_default=True,
-    help="Seconds left out at the start of the statistics (the loop's settling).",
-)
-@out_option(Path("out"), "Files go to OUT/<part name>/track/.")
-def track(part, cell_file, world_file, mode, gain, settle, out_dir):
-    """Run a part's program on the dynamic model with the laser tracker's online
-    correction and without it; error tables, plots and the corrected program."""
-    from cam.part import load_part
-    from compensation.cli import DEFAULT_WORLD, _plan_quietly, _shown
-    from compensation.world import load_world
-    from robotprog.cell import load_cell
-    from robotprog.export import write_joint_csv, write_krl, write_rapid
-    from robotprog.ik import IKError, solve_path
-    from robotprog.program import build_program
+def _write_track(res, out: Path, p, cell, world, mode: str, gain: float, settle: float):
+    """track.json, track.csv, track.png and the corrected program in ``out``/program/:
+    returns (the files but the KRL ones, the KRL files)."""
+    from robotprog.export import program_name, write_program_files
 
-    world_file = world_file or DEFAULT_WORLD
-    p = load_part(part)
-    cell = load_cell(cell_file)
-    world = load_world(world_file, p)
-    cl = _plan_quietly(p, check_grid=(40, 8)).cl
-    try:
-        prog = build_program(cell, cl, solve_path(cell, cl.tip, cl.axis))
-    except IKError as exc:
-        raise InputFileError(cell_file, "", str(exc)) from None
-    if prog.t[-1] <= settle:
-        raise click.BadParameter(f"the program lasts {prog.t[-1]:.2f} s, not more than it")
-    try:
-        res = track_scenario(p, cell, world, prog, mode, gain, settle)
-    except ValueError as exc:  # an effect or a correction that cannot act in this cell
-        raise InputFileError(world_file, "", str(exc)) from None
-    out = out_dir / p.name / "track"
-    tr = res["tracker"]
     report = {
         "part": p.name,
         "cell": cell.name,
         "world": world.name,
         "mode": mode,
         "gain_per_s": gain,
-        "tracker_rate_hz": tr.rate_hz,
+        "tracker_rate_hz": res["tracker"].rate_hz,
         "cycle_s": cell.cycle,
         "settle_s": settle,
         "gear_stiffness_nm_per_rad": res["stiffness"].tolist(),
@@ -205,26 +167,74 @@ def track(part, cell_file, world_file, mode, gain, settle, out_dir):
             for i, k in enumerate(("uncorrected", "corrected"))
         ],
     }
+    title = f"{p.name}: {mode} tracker correction, K_INT {gain:g}/s"
     files = [
         atomic.write_text(out / "track.json", json.dumps(report, indent=2) + "\n"),
         atomic.write_text(out / "track.csv", _csv(res["t"], res["errors"])),
-        atomic.write_bytes(
-            out / "track.png",
-            _plot(
-                res["t"], res["errors"], f"{p.name}: {mode} tracker correction, K_INT {gain:g}/s"
-            ),
-        ),
+        atomic.write_bytes(out / "track.png", _plot(res["t"], res["errors"], title)),
     ]
-    fixed = res["program"]
-    name = p.name.replace("-", "_") + "_track"
-    files.append(write_joint_csv(out / "program" / "joints.csv", fixed))
-    krl = write_krl(out / "program" / "krl", fixed, name, 2000)
-    files.append(write_rapid(out / "program" / "rapid" / f"{name}.mod", fixed, name, 2000))
+    programs = write_program_files(out / "program", res["program"], program_name(p.name) + "_track")
+    krl = [f for f in programs if f.parent.name == "krl"]
+    return files + [f for f in programs if f not in krl], krl
+
+
+@click.command("track")
+@part_argument
+@cell_option("Cell file.")
+@world_option("World file (default: default.toml).")
+@setting("--mode", type=click.Choice(["3dof", "6dof"]), default="6dof")
+@setting(
+    "--gain",
+    type=click.FloatRange(min=0.0, max=20.0),
+    default=4.0,
+    help="Integral gain K_INT, 1/s (the paper: 1 to 6).",
+)
+@setting(
+    "--settle",
+    type=click.FloatRange(min=0.0),
+    default=1.0,
+    help="Seconds left out at the start of the statistics (the loop's settling).",
+)
+@out_option(Path("out"), "Files go to OUT/<part name>/track/.")
+def track(part, cell_file, world_file, mode, gain, settle, out_dir):
+    """Run a part's program on the dynamic model with the laser tracker's online
+    correction and without it; error tables, plots and the corrected program."""
+    from cam.part import load_part
+    from compensation.cli.parts import plan_quietly
+    from compensation.sim import load_world
+    from robotprog.cell import load_cell
+    from robotprog.ik import IKError
+    from robotprog.program import NOMINAL_CHECK_GRID, path_program
+
+    world_file = world_file or DEFAULT_WORLD
+    p = load_part(part)
+    cell = load_cell(cell_file)
+    world = load_world(world_file, p)
+    cl = plan_quietly(p, check_grid=NOMINAL_CHECK_GRID).cl
+    try:
+        prog = path_program(cell, cl)[0]
+    except IKError as exc:
+        raise InputFileError(cell_file, "", str(exc)) from None
+    if prog.t[-1] <= settle:
+        raise click.BadParameter(f"the program lasts {prog.t[-1]:.2f} s, not more than it")
+    try:
+        res = track_scenario(p, cell, world, prog, mode, gain, settle)
+    except ValueError as exc:  # an effect or a correction that cannot act in this cell
+        raise InputFileError(world_file, "", str(exc)) from None
+    out = out_dir / p.name / "track"
+    files, krl = _write_track(res, out, p, cell, world, mode, gain, settle)
+    _print_track(res, p, cell, world, mode, gain, settle, prog.t[-1])
+    for f in files:
+        click.echo(f"  wrote           {shown(f)}")
+    click.echo(f"  (and {len(krl)} KRL files in {shown(out / 'program' / 'krl')})")
+
+
+def _print_track(res, p, cell, world, mode: str, gain: float, settle: float, duration: float):
     echo = click.echo
     echo(
         f"tracker correction of {p.name} on {cell.robot.name} in world {world.name}: {mode} at "
-        f"{tr.rate_hz:g} Hz, K_INT {gain:g}/s, cycle {cell.cycle * 1000:g} ms, "
-        f"{prog.t[-1]:.2f} s (statistics from {settle:g} s)"
+        f"{res['tracker'].rate_hz:g} Hz, K_INT {gain:g}/s, cycle {cell.cycle * 1000:g} ms, "
+        f"{duration:.2f} s (statistics from {settle:g} s)"
     )
     echo(
         f"  {'':13}{'mean |e|':>10}{'rms |e|':>10}{'max |e|':>10}"
@@ -238,6 +248,3 @@ def track(part, cell_file, world_file, mode, gain, settle, out_dir):
             f"{s['position_max_mm'] * 1e3:10.1f}"
             + "".join(f"{s[a + '_rms_mm'] * 1e3:9.1f}{s[a + '_max_mm'] * 1e3:9.1f}" for a in _AXES)
         )
-    for f in files:
-        echo(f"  wrote           {_shown(str(f))}")
-    echo(f"  (and {len(krl)} KRL files in {_shown(str(out / 'program' / 'krl'))})")

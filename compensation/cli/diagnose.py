@@ -1,48 +1,70 @@
 """``robomill diagnose``: compare a model with a measured part, say where it fails and which
-effect is missing, optionally add effects and refit (see :mod:`compensation.diagnose`)."""
+effect is missing, optionally add effects and refit (see :mod:`compensation.diagnose`);
+and the diagnosis at the end of ``robomill demo``."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import click
 
 from cam.errors import InputFileError
-from compensation.cli_options import cell_option, out_option
+from compensation.cli.base import shown
+from compensation.cli.options import (
+    SAMPLE_MODELS,
+    cell_option,
+    model_option,
+    out_option,
+    part_option,
+    points_argument,
+    setting,
+)
 
 __all__ = ["demo_diagnosis", "diagnose", "print_diagnosis"]
 
 
-def _shown(path) -> str:
-    rel = os.path.relpath(str(path))
-    return str(path) if rel.startswith("..") else rel
-
-
 def print_diagnosis(d, refit=None) -> None:
     """The comparison, the failing regions, the ranking and the verdict on the screen."""
-    from compensation.diagnose import diagnosis_text as _text
+    from compensation.diagnose import diagnosis_text
 
-    click.echo(_text(d, refit).rstrip("\n"))
+    click.echo(diagnosis_text(d, refit).rstrip("\n"))
+
+
+def _dexel_grid(dexels: str) -> tuple[int, ...]:
+    try:
+        grid = tuple(int(x) for x in dexels.lower().split("x"))
+        if len(grid) != 2 or min(grid) < 2:
+            raise ValueError
+    except ValueError:
+        raise click.BadParameter(f"expected N_UxN_V, e.g. 200x30; got {dexels!r}") from None
+    return grid
+
+
+def _check_effects(model, model_file, add, candidates: str) -> list[str] | None:
+    """The effects of ``--add`` checked against ``model``, and those of ``--candidates``
+    as a list (None: let the diagnosis choose)."""
+    names = [c.__name__ for c in model.registry]
+    for a in add:
+        if a not in names:
+            raise InputFileError(
+                model_file, "--add", f"unknown effect {a!r}; known: {', '.join(names)}"
+            )
+        if a in model.effects:
+            raise InputFileError(model_file, "--add", f"the model already has {a}")
+    cand = [c.strip() for c in candidates.split(",") if c.strip()] or None
+    for c in cand or ():
+        if c not in names:
+            raise InputFileError(
+                model_file, "--candidates", f"unknown effect {c!r}; known: {', '.join(names)}"
+            )
+    return cand
 
 
 @click.command("diagnose")
-@click.argument("points_file", metavar="POINTS", type=click.Path(dir_okay=False, path_type=Path))
-@click.option(
-    "--part",
-    "part_file",
-    type=click.Path(dir_okay=False, path_type=Path),
-    required=True,
-    help="Part file the points were measured on.",
-)
-@cell_option
-@click.option(
-    "--model",
-    "model_file",
-    type=click.Path(dir_okay=False, path_type=Path),
-    required=True,
-    help="model.toml: the effects you believe in.",
-)
+@points_argument
+@part_option()
+@cell_option()
+@model_option("model.toml: the effects you believe in.", required=True)
 @click.option(
     "--candidates",
     default="",
@@ -56,10 +78,9 @@ def print_diagnosis(d, refit=None) -> None:
     metavar="EFFECT",
     help="Add this effect (all parameters fitted) and refit; repeatable, in order.",
 )
-@click.option(
+@setting(
     "--dexels",
     default="200x30",
-    show_default=True,
     metavar="N_UxN_V",
     help="Dexel grid of the model's cut simulation.",
 )
@@ -75,30 +96,12 @@ def diagnose(points_file, part_file, cell_file, model_file, candidates, add, dex
     from robotprog.cell import load_cell
     from robotprog.ik import IKError
 
-    try:
-        grid = tuple(int(x) for x in dexels.lower().split("x"))
-        if len(grid) != 2 or min(grid) < 2:
-            raise ValueError
-    except ValueError:
-        raise click.BadParameter(f"expected N_UxN_V, e.g. 200x30; got {dexels!r}") from None
+    grid = _dexel_grid(dexels)
     part = load_part(part_file)
     cell = load_cell(cell_file)
     model = load_model(model_file)
     points = load_points(points_file)
-    names = [c.__name__ for c in model.registry]
-    for a in add:
-        if a not in names:
-            raise InputFileError(
-                model_file, "--add", f"unknown effect {a!r}; known: {', '.join(names)}"
-            )
-        if a in model.effects:
-            raise InputFileError(model_file, "--add", f"the model already has {a}")
-    cand = [c.strip() for c in candidates.split(",") if c.strip()] or None
-    for c in cand or ():
-        if c not in names:
-            raise InputFileError(
-                model_file, "--candidates", f"unknown effect {c!r}; known: {', '.join(names)}"
-            )
+    cand = _check_effects(model, model_file, add, candidates)
     with click.progressbar(length=1 + len(add), label="diagnosing") as bar:
         try:
             if add:
@@ -117,24 +120,24 @@ def diagnose(points_file, part_file, cell_file, model_file, candidates, add, dex
         click.echo("after the added effect(s):")
         print_diagnosis(last)
     for f in files:
-        click.echo(f"  wrote           {_shown(f)}")
+        click.echo(f"  wrote           {shown(f)}")
 
 
 def demo_diagnosis(part, cell_file, world_file, out_dir: Path, steps: int = 2) -> None:
     """The end of ``robomill demo``: machine ``part`` in the world, diagnose the sample
     nominal model against the measurement, add the effect each diagnosis proposes (up to
     ``steps``) and print the error falling step by step."""
-    from compensation.diagnose import Refit, nominal_program, write_diagnosis
+    from compensation.diagnose import Refit, write_diagnosis
     from compensation.diagnose import diagnose as run
     from compensation.model import load_model
-    from compensation.world import load_world, simulate
+    from compensation.sim import load_world, simulate
     from metrology.report import measure
     from robotprog.cell import load_cell
+    from robotprog.program import nominal_program
 
-    models = Path(__file__).resolve().parents[1] / "samples" / "models"
     cell = load_cell(cell_file)
     world = load_world(world_file, part)
-    model = load_model(models / "nominal.toml")
+    model = load_model(SAMPLE_MODELS / "nominal.toml")
     program = nominal_program(part, cell)
     sim = simulate(part, cell, world, program)
     m = measure(part, sim.points)
@@ -158,4 +161,4 @@ def demo_diagnosis(part, cell_file, world_file, out_dir: Path, steps: int = 2) -
             )
         click.echo(f"  verdict now: {ds[-1].verdict}")
     for f in write_diagnosis(res, out_dir):
-        click.echo(f"  wrote           {_shown(f)}")
+        click.echo(f"  wrote           {shown(f)}")

@@ -1,0 +1,153 @@
+"""Model versus measurement: where the user's model fails and which physical effect is
+missing (``robomill diagnose``).
+
+:func:`diagnose` compares a :class:`~compensation.model.Model` with the measured points of
+a part (units mm, s, rad, N; part frame; errors + = material left) and returns a
+:class:`Diagnosis`: the residual and its tests against the noise floor, where it fails,
+the candidate effects ranked by BIC with simultaneous intervals, the pairs the measurement
+cannot tell apart and a verdict. :func:`add_and_refit` adds effects in turn;
+:func:`write_diagnosis` writes the text, JSON, CSV and PNG outputs. The method and the
+experiments behind it are in ``docs/methods/diagnosis.md``.
+
+Modules, one a step: :mod:`.contact` (the model's prediction and the linear contact map),
+:mod:`.noise` (the noise model and the tests that use it), :mod:`.candidates` (fitting and
+ranking the candidates), :mod:`.evidence` (BIC, intervals, confusable pairs, the verdict),
+:mod:`.words` (where it fails, in words), :mod:`.core` (:func:`diagnose`), :mod:`.refit`
+and :mod:`.report`.
+"""
+
+from compensation.diagnose.candidates import (
+    CHECK_BIC,
+    CHECK_TOP,
+    GN_MAX_NFEV,
+    Candidate,
+    candidate_names,
+    check_best,
+    checked,
+    fit_candidate,
+    rank_candidates,
+)
+from compensation.diagnose.contact import (
+    HINT_WINDOW,
+    ContactMap,
+    Prediction,
+    contact_map,
+    generating_samples,
+    hint_key,
+    predict,
+)
+from compensation.diagnose.core import (
+    Comparison,
+    Diagnosis,
+    ModelFit,
+    Observation,
+    compare,
+    diagnose,
+    fit_model,
+    observe,
+)
+from compensation.diagnose.evidence import (
+    CONFUSABLE,
+    EVIDENCE_BIC,
+    Z_CRIT,
+    bic,
+    confusable_pairs,
+    correlated_pairs,
+    evidence_pairs,
+    interval,
+    leaves_no_pattern,
+    reproduce,
+    verdict,
+)
+from compensation.diagnose.noise import (
+    NoiseModel,
+    datum_frame_covariance,
+    low_rank,
+    moran_z,
+    noise_covariance,
+    path_factor,
+    point_noise,
+    time_factor,
+    wander_noise,
+    white_sigma,
+)
+from compensation.diagnose.refit import Refit, add_and_refit
+from compensation.diagnose.report import (
+    diagnosis_text,
+    maps_png,
+    ranking_png,
+    refit_png,
+    write_diagnosis,
+)
+from compensation.diagnose.words import (
+    Orientation,
+    explain,
+    failing_regions,
+    fmt,
+    orientation,
+    suggestion,
+)
+from compensation.model import Model, load_model
+
+__all__ = [
+    "CHECK_BIC",
+    "CHECK_TOP",
+    "CONFUSABLE",
+    "EVIDENCE_BIC",
+    "GN_MAX_NFEV",
+    "HINT_WINDOW",
+    "Z_CRIT",
+    "Candidate",
+    "Comparison",
+    "ContactMap",
+    "Diagnosis",
+    "Model",
+    "ModelFit",
+    "NoiseModel",
+    "Observation",
+    "Orientation",
+    "Prediction",
+    "Refit",
+    "add_and_refit",
+    "bic",
+    "candidate_names",
+    "check_best",
+    "checked",
+    "compare",
+    "confusable_pairs",
+    "contact_map",
+    "correlated_pairs",
+    "datum_frame_covariance",
+    "diagnose",
+    "diagnosis_text",
+    "evidence_pairs",
+    "explain",
+    "failing_regions",
+    "fit_candidate",
+    "fit_model",
+    "fmt",
+    "generating_samples",
+    "hint_key",
+    "interval",
+    "leaves_no_pattern",
+    "load_model",
+    "low_rank",
+    "maps_png",
+    "moran_z",
+    "noise_covariance",
+    "observe",
+    "orientation",
+    "path_factor",
+    "point_noise",
+    "predict",
+    "rank_candidates",
+    "ranking_png",
+    "refit_png",
+    "reproduce",
+    "suggestion",
+    "time_factor",
+    "verdict",
+    "wander_noise",
+    "white_sigma",
+    "write_diagnosis",
+]

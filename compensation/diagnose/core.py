@@ -1,0 +1,455 @@
+"""The diagnosis as a sequence of steps: observe the measured points, predict the model
+(its "fit" parameters refined by full re-simulation), compare, find where it fails, rank
+the candidate effects, tell which the measurement cannot separate, conclude
+(:func:`diagnose`; units mm, s, rad, N; part frame; errors + = material left).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from compensation.diagnose.candidates import (
+    Candidate,
+    candidate_names,
+    check_best,
+    rank_candidates,
+)
+from compensation.diagnose.contact import ContactMap, Prediction, contact_map, hint_key, predict
+from compensation.diagnose.evidence import Z_CRIT, bic, confusable_pairs, interval, verdict
+from compensation.diagnose.noise import (
+    NoiseModel,
+    datum_frame_covariance,
+    moran_z,
+    noise_covariance,
+    point_noise,
+)
+from compensation.diagnose.words import failing_regions, orientation
+from compensation.effects.solver import BoundedGLS
+from compensation.model import Model, build_effects
+from metrology.moran import inverse_distance_weights
+from metrology.report import measure
+from robotprog.program import nominal_program
+
+__all__ = [
+    "Comparison",
+    "Diagnosis",
+    "ModelFit",
+    "Observation",
+    "compare",
+    "diagnose",
+    "fit_model",
+    "observe",
+]
+
+NOISE_FLOOR_NOTE = (
+    "the point noise (the decomposition's random sigma; with a stated path "
+    "repeatability, white tracker noise and the path wander's normal part) and the "
+    "datum frame's error (RMS over the points) in quadrature"
+)
+
+
+@dataclass(frozen=True, eq=False)
+class Diagnosis:
+    """The comparison of a model with a measurement.
+
+    Arrays over the n valid measured points: uv (n, 2), xyz (n, 3) aligned ball centres,
+    part frame, mm; measured, predicted (with the model's fitted parameters), residual
+    (n,) mm. rms, max_abs : of the residual, mm; fit_percent : 100 (1 - |r| / |y - mean y|)
+    (NRMSE fit); moran_z, z_critical : residual-corrected Moran Z of the residual and its
+    one-sided critical value; offset_z : the residual along the datum frame's directions
+    against the frame's error (one-sided z);
+    regions : where it fails (:func:`compensation.diagnose.words.failing_regions`);
+    candidates : ranked :class:`Candidate` (best BIC first); confusable : pairs
+    {"pair", "kind", "correlation", "suggestion"}; floor : the non-repeatable floor (mm) and
+    its parts in ``noise``; systematic : whether a systematic residual is left; proposed :
+    the candidate that explains it (or None); verdict : the conclusion in words; fitted :
+    the model's "fit" parameters {"Type.param": (value, lo95, hi95)}.
+    """
+
+    model: Model
+    uv: np.ndarray
+    xyz: np.ndarray
+    measured: np.ndarray
+    predicted: np.ndarray
+    residual: np.ndarray
+    rms: float
+    max_abs: float
+    fit_percent: float
+    moran_z: float
+    z_critical: float
+    regions: tuple[dict, ...]
+    candidates: tuple[Candidate, ...]
+    verdict: str
+    offset_z: float = 0.0
+    confusable: tuple[dict, ...] = ()
+    floor: float = float("nan")
+    rms_in_frame: float = float("nan")
+    noise: dict = field(default_factory=dict)
+    systematic: bool = False
+    proposed: str | None = None
+    explained: bool = False
+    fitted: dict = field(default_factory=dict)
+    field_grid: tuple | None = None  # (u (a,), v (b,), field (a, b) mm, significant (a, b))
+    timings: dict = field(default_factory=dict)
+    internals: dict = field(default_factory=dict, repr=False)  # contact map, noise model
+
+    def summary(self) -> dict:
+        """JSON-ready figures (no per-point arrays)."""
+        return {
+            "model": self.model.name,
+            "model_effects": list(self.model.effects),
+            "points": int(self.residual.size),
+            "rms_mm": self.rms,
+            "max_abs_mm": self.max_abs,
+            "fit_percent": self.fit_percent,
+            "moran_z": self.moran_z,
+            "z_critical": self.z_critical,
+            "offset_z": self.offset_z,
+            "floor_mm": self.floor,
+            "rms_in_frame_mm": self.rms_in_frame,
+            "noise": self.noise,
+            "systematic": self.systematic,
+            "proposed": self.proposed,
+            "explained": self.explained,
+            "verdict": self.verdict,
+            "fitted": {k: list(v) for k, v in self.fitted.items()},
+            "regions": [{**r, "u": list(r["u"]), "v": list(r["v"])} for r in self.regions],
+            "candidates": [
+                {**c.as_dict(), "params": {k: list(v) for k, v in c.params.items()}}
+                for c in self.candidates
+            ],
+            "confusable": [{**c, "pair": list(c["pair"])} for c in self.confusable],
+            "timings_s": self.timings,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """The valid measured points of a measurement ``m``: uv (n, 2); xyz (n, 3) aligned
+    ball centres; y (n,) measured errors, mm; x_s, n_s (n, 3) their foot points and
+    outward normals on the design surface; frame_rows (n, 6) [n, xyz x n]; frame_cov
+    (6, 6) the datum frame's twist covariance (part frame: v mm, w rad)."""
+
+    m: object
+    uv: np.ndarray
+    xyz: np.ndarray
+    y: np.ndarray
+    x_s: np.ndarray
+    n_s: np.ndarray
+    frame_rows: np.ndarray
+    frame_cov: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ModelFit:
+    """The model's prediction with its "fit" parameters refined: the effects and their
+    prediction at the last iterate, the free parameters [(effect index, param index,
+    name)], the contact map there, the free columns Xf (n, q) and their increments' bounds
+    lo_f, hi_f (q,), the linear fit ``base`` of the increments to the full residual, and
+    ``refine``: the re-simulations the checks of candidates may take (0 once a step was
+    rolled back)."""
+
+    effects: list
+    prediction: Prediction
+    free: list
+    cmap: ContactMap
+    Xf: np.ndarray
+    lo_f: np.ndarray
+    hi_f: np.ndarray
+    base: BoundedGLS
+    refine: int
+
+
+@dataclass(frozen=True, eq=False)
+class Comparison:
+    """The model's residual (n,) mm and prediction against the measurement, the Moran
+    weights, the residual's Moran Z and datum-frame offset z, whether it is systematic,
+    its sum of squares (mm^2) and BIC, and the model's fitted "fit" parameters."""
+
+    residual: np.ndarray
+    predicted: np.ndarray
+    weights: object
+    moran_z: float
+    offset_z: float
+    systematic: bool
+    rss: float
+    bic: float
+    fitted: dict
+
+
+class _Laps:
+    """Wall-clock seconds of each step (``timings``)."""
+
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, key: str) -> None:
+        now = time.perf_counter()
+        self.times[key] = now - self._last
+        self._last = now
+
+
+def observe(part, points, measurement, cache: dict) -> Observation:
+    """The :class:`Observation` of ``points`` (aligned and decomposed unless a ready
+    ``measurement`` is given); the datum frame's covariance is kept in ``cache``."""
+    m = measurement if measurement is not None else measure(part, points)
+    ok = m.valid
+    uv = np.column_stack([m.u[ok], m.v[ok]])
+    xyz, y = m.centres[ok], m.error[ok]
+    x_s = part.surface.evaluate(uv[:, 0], uv[:, 1])
+    n_s = part.surface.normals(uv[:, 0], uv[:, 1])
+    frame_rows = np.hstack([n_s, np.cross(xyz, n_s)])
+    fkey = ("datum frame", id(m))
+    if fkey not in cache:
+        cache[fkey] = (m, datum_frame_covariance(part, m.points, m.T_part_tracker))
+    return Observation(m, uv, xyz, y, x_s, n_s, frame_rows, cache[fkey][1])
+
+
+def _free_params(model, effects):
+    """[(effect index, param index, name)] of the model's "fit" parameters."""
+    out = []
+    for i, (entry, eff) in enumerate(zip(model.entries, effects, strict=True)):
+        free = set(entry.free)
+        out += [
+            (i, k, f"{entry.type}.{p.name}") for k, p in enumerate(eff.params) if p.name in free
+        ]
+    return out
+
+
+def _free_columns(cmap, effects, free):
+    """(n, q) the contact map's columns of the free parameters ``free``."""
+    cols = []
+    for i, k, _ in free:
+        cols.append(cmap.columns(effects[i], effects[i].theta)[:, k])
+    return np.column_stack(cols) if cols else np.zeros((cmap.index.size, 0))
+
+
+def _free_bounds(effects, free):
+    """(lo, hi) (q,) bounds of the free parameters' increments from their current values."""
+    lo = np.array([effects[i].params[k].bounds[0] - effects[i].theta[k] for i, k, _ in free])
+    hi = np.array([effects[i].params[k].bounds[1] - effects[i].theta[k] for i, k, _ in free])
+    return lo.reshape(-1), hi.reshape(-1)
+
+
+def fit_model(part, cell, model, program, dexels, cache, obs, noise, refine, say) -> ModelFit:
+    """The model's prediction, its "fit" parameters refined by up to ``refine`` full
+    re-simulations: Gauss-Newton through the contact map; a step that makes the full
+    simulation fit worse is halved, at most three times, and the best iterate is kept.
+    Predictions and generating samples are kept in ``cache``."""
+    y, uv = obs.y, obs.uv
+    current, best, halvings, it = model, None, 0, 0
+    while True:
+        say(f"predict the model ({it + 1})")
+        effects = build_effects(current, part, cell)
+        key = (id(program), tuple(dexels), current.to_toml())
+        pred = cache.get(key)
+        if pred is None:
+            pred = cache[key] = predict(part, program, effects, dexels)
+        free = _free_params(model, effects)
+        r_full = y - pred.error_at(uv)
+        rw = noise.whiten(r_full)
+        rss_full = float(rw @ rw)
+        vals = {
+            (model.entries[i].type, effects[i].params[k].name): float(effects[i].theta[k])
+            for i, k, _ in free
+        }
+        if best is not None and rss_full > best[0] and halvings < 3:
+            halvings += 1
+            current = model.with_values({k: 0.5 * (best[1][k] + v) for k, v in vals.items()})
+            continue
+        hkey = hint_key(obs.x_s)
+        cmap = contact_map(part, pred, obs.x_s, obs.n_s, effects, hint=cache.get(hkey))
+        cache[hkey] = cmap.samples[cmap.index]
+        Xf = _free_columns(cmap, effects, free)
+        lo_f, hi_f = _free_bounds(effects, free)
+        # The weak prior: the uniform distribution over the bounds, by its mean and
+        # variance; increments, so its mean is the bounds' middle.
+        base = BoundedGLS(lo_f, hi_f, noise, prior_center=0.5 * (lo_f + hi_f))
+        base.fit(Xf, r_full)
+        if best is not None and rss_full > best[0]:
+            # Halving did not help: go back to the best iterate and stop there.
+            current = model.with_values(best[1])
+            refine, it = 0, refine
+            best = None
+            continue
+        best = (rss_full, vals)
+        if not free:
+            break
+        step = {}
+        for (i, k, _), b in zip(free, base.coef_, strict=True):
+            step[(model.entries[i].type, effects[i].params[k].name)] = float(
+                effects[i].theta[k] + b
+            )
+        change = np.abs(base.coef_) / np.maximum(np.abs(hi_f - lo_f), 1e-300)
+        if it >= refine or change.max() < 1e-4:
+            break
+        it, halvings = it + 1, 0
+        current = model.with_values(step)
+    return ModelFit(effects, pred, free, cmap, Xf, lo_f, hi_f, base, refine)
+
+
+def compare(obs: Observation, fit: ModelFit, noise: NoiseModel) -> Comparison:
+    """The residual of the refined model against the measurement and its tests: Moran Z
+    (the constant, the frame rows and the free columns projected out) and the datum-frame
+    offset z, systematic when either reaches ``Z_CRIT``; the fitted parameters with 95 %
+    intervals simultaneous over each effect's free parameters."""
+    resid = fit.base.residual_
+    n, q = resid.size, fit.Xf.shape[1]
+    weights = inverse_distance_weights(obs.x_s)  # over the foot points (Measurement.feet)
+    z0 = moran_z(resid, weights, fit.Xf, obs.frame_rows, noise)
+    off0 = noise.frame_z(resid)
+    fitted = {}
+    for j, (i, k, nm) in enumerate(fit.free):
+        p = fit.effects[i].params[k]
+        val = fit.effects[i].theta[k] + fit.base.coef_[j]
+        m_i = sum(1 for f in fit.free if f[0] == i)
+        sd = math.sqrt(max(fit.base.cov_[j, j], 0))
+        fitted[nm] = interval(val, sd, n - q, *p.bounds, m_i)
+    return Comparison(
+        residual=resid,
+        predicted=obs.y - resid,
+        weights=weights,
+        moran_z=z0,
+        offset_z=off0,
+        systematic=bool(z0 >= Z_CRIT or off0 >= Z_CRIT),
+        rss=float(resid @ resid),
+        bic=bic(fit.base.rss_, n, q),
+        fitted=fitted,
+    )
+
+
+def diagnose(
+    part,
+    cell,
+    points,
+    model: Model,
+    *,
+    candidates=None,
+    progress=None,
+    program=None,
+    dexels: tuple[int, int] = (200, 30),
+    refine: int = 2,
+    measurement=None,
+    cache: dict | None = None,
+    check_top: bool = True,
+) -> Diagnosis:
+    """Compare ``model`` with the measured ``points`` (a PointSet) of ``part`` cut in
+    ``cell`` and rank the candidate effects the model lacks (default: every repeatable
+    effect it can name). ``program``: the program that cut the part (default: the nominal
+    one); ``dexels``: the cut simulation's grid; ``refine``: full re-simulations at the
+    fitted values of the model's "fit" parameters; ``measurement``: a ready
+    :class:`metrology.report.Measurement` of the points; ``cache``: predictions, the datum
+    frame's covariance and generating samples kept between calls on the same inputs;
+    ``check_top``: refit the best candidates through the full simulation. ``progress``
+    takes messages."""
+    say = progress or (lambda _msg: None)
+    laps = _Laps()
+    say("align and decompose the measurement")
+    cache = {} if cache is None else cache  # shared with the full-simulation checks
+    obs = observe(part, points, measurement, cache)
+    laps.lap("measure")
+    program = program if program is not None else nominal_program(part, cell)
+    laps.lap("program")
+    sigma_w, P = point_noise(part, cell, model, program, dexels, cache, obs.m, obs.x_s, obs.n_s)
+    noise = noise_covariance(sigma_w, obs.frame_rows, obs.frame_cov, P)
+    fit = fit_model(part, cell, model, program, dexels, cache, obs, noise, refine, say)
+    laps.lap("predict")
+    cmp = compare(obs, fit, noise)
+    laps.lap("compare")
+
+    orient = orientation(part, program.tcp_path(), obs.uv, fit.cmap.samples[fit.cmap.index])
+    regions, grid = (), None
+    if cmp.systematic:
+        say("where it fails")
+        regions, grid = failing_regions(part, obs.uv, obs.x_s, cmp.residual, noise, orient, Z_CRIT)
+    laps.lap("regions")
+
+    names = candidate_names(model, candidates)
+    ranked, sigs, fitted_sigs = [], {}, {}
+    if cmp.systematic:
+        tests = (cmp.weights, obs.frame_rows, cmp.bic, cmp.rss)
+        free = (fit.Xf, fit.lo_f, fit.hi_f)
+        ranked, sigs, fitted_sigs = rank_candidates(
+            names, model, fit.cmap, cmp.residual, free, noise, tests, say
+        )
+    if ranked and check_top:
+        # The contact map is first order about the model's execution; a large missing
+        # effect moves the engagement and the forces: refit the best through the full
+        # simulation.
+        def rediagnose(with_candidate):
+            return diagnose(
+                part,
+                cell,
+                points,
+                with_candidate,
+                candidates=[],
+                program=program,
+                dexels=dexels,
+                refine=fit.refine,
+                measurement=obs.m,
+                cache=cache,
+                check_top=False,
+            )
+
+        ranked = check_best(ranked, rediagnose, model, noise, cmp.rss, say)
+    laps.lap("candidates")
+    n = cmp.residual.size
+    confusable = confusable_pairs(ranked, sigs, fitted_sigs, fit.Xf, noise, n)
+    laps.lap("identifiability")
+    conclusion = verdict(
+        cmp.systematic, ranked, cmp.rss, noise, n, confusable, cmp.moran_z, cmp.offset_z
+    )
+    found = (regions, grid, tuple(ranked), tuple(confusable), conclusion)
+    return _assemble(model, obs, fit, cmp, noise, found, laps.times)
+
+
+def _assemble(model, obs, fit, cmp, noise, found, timings) -> Diagnosis:
+    """The :class:`Diagnosis` of the steps' results; ``found`` = (regions, field grid,
+    ranked candidates, confusable pairs, (verdict, proposed, explained))."""
+    regions, grid, ranked, confusable, (words, proposed, explained) = found
+    resid, y = cmp.residual, obs.y
+    spread = np.linalg.norm(y - y.mean())
+    return Diagnosis(
+        model=model,
+        uv=obs.uv,
+        xyz=obs.xyz,
+        measured=y,
+        predicted=cmp.predicted,
+        residual=resid,
+        rms=float(np.sqrt(np.mean(resid**2))),
+        max_abs=float(np.abs(resid).max()),
+        fit_percent=float(100 * (1 - np.linalg.norm(resid) / spread)) if spread > 0 else 0.0,
+        moran_z=cmp.moran_z,
+        z_critical=Z_CRIT,
+        regions=regions,
+        candidates=ranked,
+        verdict=words,
+        offset_z=cmp.offset_z,
+        confusable=confusable,
+        floor=noise.floor,
+        rms_in_frame=noise.rms_in_frame(resid),
+        noise={
+            "random_sigma_mm": noise.point_sigma,
+            "white_sigma_mm": noise.sigma,
+            "path_sigma_mm": noise.sigma_path,
+            "datum_sigma_mm": noise.sigma_d,
+            "floor": NOISE_FLOOR_NOTE,
+        },
+        systematic=cmp.systematic,
+        proposed=proposed,
+        explained=explained,
+        fitted=cmp.fitted,
+        field_grid=grid,
+        timings={k: round(v, 3) for k, v in timings.items()},
+        internals={
+            "contact_map": fit.cmap,
+            "noise": noise,
+            "prediction": fit.prediction,
+            "effects": fit.effects,
+        },
+    )

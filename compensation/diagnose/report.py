@@ -1,0 +1,194 @@
+"""The diagnosis's outputs: its text, JSON summary, per-point CSV and PNG plots
+(:func:`write_diagnosis`)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from cam import atomic
+from compensation.diagnose.core import Diagnosis
+from compensation.diagnose.refit import Refit
+from compensation.diagnose.words import fmt
+
+__all__ = ["diagnosis_text", "maps_png", "ranking_png", "refit_png", "write_diagnosis"]
+
+
+def diagnosis_text(d: Diagnosis, refit: Refit | None = None) -> str:
+    """The diagnosis in words (``diagnosis.txt`` and the command's output): the comparison,
+    the fitted parameters, the verdict, where it fails, the ranked candidates (the best
+    three with their parameters), the confusable pairs and, for a ``refit``, its table."""
+    um = 1000
+    lines = [
+        f"diagnosis of model {d.model.name} ({', '.join(d.model.effects) or 'no effects'})",
+        f"  points          {d.residual.size}",
+        f"  residual        RMS {d.rms * um:.1f} um, max |r| {d.max_abs * um:.1f} um, fit "
+        f"{d.fit_percent:.1f} %, floor {d.floor * um:.1f} um",
+        f"  in the frame    RMS {d.rms_in_frame * um:.1f} um less the datum frame's "
+        f"estimated error (point noise {d.noise.get('random_sigma_mm', float('nan')) * um:.1f} um)",
+        f"  Moran Z         {d.moran_z:.2f} (critical {d.z_critical}); mean offset "
+        f"{d.residual.mean() * um:+.1f} um ({d.offset_z:.2f} standard errors)",
+    ]
+    for k, (v, lo, hi) in d.fitted.items():
+        lines.append(f"  fitted          {k} = {fmt(v)} [{fmt(lo)}, {fmt(hi)}]")
+    lines.append(f"  verdict         {d.verdict}")
+    if d.regions:
+        lines.append("where it fails:")
+        lines += [f"  - {r['text']}" for r in d.regions]
+    if d.candidates:
+        lines.append("candidates (best first):")
+        lines.append("  effect              dBIC   RMS um  Z after  share")
+        for c in d.candidates:
+            lines.append(
+                f"  {c.name:<18} {c.delta_bic:7.1f}  {c.rms_after * um:6.1f}  "
+                f"{c.z_after:7.2f}  {c.share:5.1%}"
+            )
+        for c in d.candidates[:3]:
+            lines.append(f"  {c.name}: {c.explanation}")
+            for p, (v, lo, hi) in c.params.items():
+                lines.append(
+                    f"      {p} = {fmt(v)} {c.units[p]} (95 % simultaneous: {fmt(lo)} .. {fmt(hi)})"
+                )
+    if d.confusable:
+        lines.append("confusable on this measurement plan:")
+        for c in d.confusable:
+            a, b = c["pair"]
+            how = {
+                "correlated": f"correlation {c['correlation'] or 0:.3f}",
+                "close": f"BIC {c.get('delta_bic', 0):.1f} apart",
+                "not excluded": f"the second fits as well with more parameters, BIC "
+                f"{c.get('delta_bic', 0):.1f} worse: not excluded",
+            }[c.get("kind", "correlated")]
+            lines.append(f"  - {a} / {b} ({how}): {c['suggestion']}")
+    if refit is not None:
+        lines.append("add and refit:")
+        for row in refit.table():
+            lines.append(
+                f"  {row['added'] or '(model)':<18} RMS {row['rms_mm'] * um:6.1f} um  Moran Z "
+                f"{row['moran_z']:6.2f}  {'systematic' if row['systematic'] else 'at the floor'}"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def maps_png(d: Diagnosis) -> bytes:
+    """PNG of the measured, predicted and residual errors over (u, v), the failing regions
+    outlined on the residual."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cam.errormap import png_bytes
+
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.4))
+    vals = [d.measured, d.predicted, d.residual]
+    lim = max(np.abs(np.r_[d.measured, d.predicted]).max(), 1e-6) * 1000
+    for ax, val, title in zip(axes, vals, ["measured", "predicted", "residual"], strict=True):
+        lm = lim if title != "residual" else max(np.abs(d.residual).max() * 1000, 1e-3)
+        sc = ax.scatter(
+            d.uv[:, 0], d.uv[:, 1], c=val * 1000, cmap="RdBu_r", vmin=-lm, vmax=lm, s=30
+        )
+        fig.colorbar(sc, ax=ax, label="error (um): + undercut, - gouge")
+        ax.set_xlabel("u (along the path)")
+        ax.set_ylabel("v (along the ruling)")
+        ax.set_title(title)
+    for r in d.regions:
+        (a, b), (c, e) = r["u"], r["v"]
+        axes[2].plot([a, b, b, a, a], [c, c, e, e, c], "k-", lw=1.5)
+    fig.suptitle(
+        f"model {d.model.name}: residual RMS {d.rms * 1000:.1f} um, Moran Z {d.moran_z:.2f}"
+    )
+    fig.tight_layout()
+    return png_bytes(fig)
+
+
+def ranking_png(d: Diagnosis) -> bytes:
+    """PNG of the residual RMS after each candidate (best BIC at the top), the model's and
+    the floor marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cam.errormap import png_bytes
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    names = [c.name for c in d.candidates] or ["(none)"]
+    rms = [c.rms_after * 1000 for c in d.candidates] or [0]
+    ax.barh(names[::-1], rms[::-1])
+    ax.axvline(d.rms * 1000, color="k", ls="--", label="model")
+    ax.axvline(d.floor * 1000, color="k", ls=":", label="floor")
+    ax.set_xlabel("residual RMS after the candidate (um)")
+    ax.legend()
+    ax.set_title("candidates, best BIC at the top")
+    fig.tight_layout()
+    return png_bytes(fig)
+
+
+def refit_png(r: Refit) -> bytes:
+    """PNG of the residual RMS after each added effect."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cam.errormap import png_bytes
+
+    rows = r.table()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(range(len(rows)), [x["rms_mm"] * 1000 for x in rows], "o-", label="residual RMS")
+    ax.axhline(r.steps[0].floor * 1000, color="k", ls=":", label="floor")
+    ax.set_xticks(range(len(rows)), ["model"] + [f"+{a}" for a in r.added])
+    ax.set_ylabel("residual RMS (um)")
+    ax.legend()
+    ax.set_title("error after each added effect")
+    fig.tight_layout()
+    return png_bytes(fig)
+
+
+def write_diagnosis(d: Diagnosis | Refit, out_dir) -> list[Path]:
+    """diagnosis.json, diagnosis.txt, diagnosis_points.csv, diagnosis_maps.png and
+    candidates.png in ``out_dir`` (for a Refit: of its last step, the candidates of its
+    first, the refit's table in diagnosis.json, plus refit.png and before_maps.png), each
+    written atomically; returns the paths."""
+    out = Path(out_dir)
+    refit = d if isinstance(d, Refit) else None
+    last = refit.steps[-1] if refit else d
+    first = refit.steps[0] if refit else d
+    summary = last.summary()
+    if refit:
+        summary["refit"] = refit.table()
+    rows = ["u,v,x,y,z,measured_mm,predicted_mm,residual_mm"] + [
+        f"{a:.6f},{b:.6f},{x:.6f},{yy:.6f},{z:.6f},{mm:.6f},{p:.6f},{r:.6f}"
+        for (a, b), (x, yy, z), mm, p, r in zip(
+            last.uv, last.xyz, last.measured, last.predicted, last.residual, strict=True
+        )
+    ]
+    files = [
+        atomic.write_text(out / "diagnosis.json", json.dumps(_jsonable(summary), indent=2) + "\n"),
+        atomic.write_text(out / "diagnosis.txt", diagnosis_text(last, refit)),
+        atomic.write_text(out / "diagnosis_points.csv", "\n".join(rows) + "\n"),
+        atomic.write_bytes(out / "diagnosis_maps.png", maps_png(last)),
+        atomic.write_bytes(out / "candidates.png", ranking_png(first)),
+    ]
+    if refit:
+        files.append(atomic.write_bytes(out / "refit.png", refit_png(refit)))
+        files.append(atomic.write_bytes(out / "before_maps.png", maps_png(first)))
+    return files
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
