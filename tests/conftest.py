@@ -109,62 +109,6 @@ FILE_SECONDS = {
     "test_surface.py": 12,
 }
 
-# Tests of more than about 5 s with the fixtures only they use (all their parameters,
-# measured as above) in files that do not mark them themselves: slow, so that make check
-# (-m "not slow") stays a fast inner loop; make test runs them all.
-SLOW_TESTS = {
-    "test_cli.py": {"test_demo_runs_on_the_bundled_sample"},
-    "test_mirror.py": {
-        "test_repeat_scale_is_the_spread_of_repeat_cuts_against_the_stated_noise",
-        "test_model_gain_is_recovered_and_divides_the_mirror",
-        "test_loop_cuts_the_program_that_program_fn_returns",
-        "test_shared_noise_recovers_a_known_error_along_the_rulings",
-        "test_frame_free_tests_take_the_shared_error_as_noise",
-    },
-    "test_distance.py": {"test_distance_matches_brute_force_within_1e6_mm"},
-    "test_ilc_run.py": {
-        "test_armside_ilc_removes_85_percent_of_the_error_within_3_iterations",
-        "test_norm_optimal_converges_with_q_above_the_first_elastic_mode",
-        "test_force_ilc_halves_the_dynamic_error_and_leaves_the_offset",
-        "test_armside_corrected_program_cuts_a_better_surface",
-        "test_divergence_stops_and_keeps_the_best_program",
-        "test_files",
-    },
-    "test_world.py": {
-        "test_same_seed_same_files_other_seed_other_noise_only",
-        "test_simulated_measurement_files",
-    },
-    "test_ik.py": {
-        "test_flank_paths_of_every_sample_part_are_solved_exactly",
-        "test_unreachable_part_names_the_cl_indices",
-    },
-    "test_alignment.py": {
-        "test_reported_covariance_is_calibrated",
-        "test_one_gross_outlier_on_a_datum_face_is_rejected_not_masked",
-    },
-    "test_measure_report.py": {
-        "test_dense_scan_rejects_every_gross_outlier",
-        "test_moran_weights_over_foot_points_keep_white_noise_white",
-    },
-    "test_surface.py": {"test_tessellated_area_approaches_integrated_area"},
-    "test_program.py": {
-        "test_program_cli_on_every_sample_part",
-        "test_program_cli_names_unreachable_poses",
-    },
-    "test_diagnose.py": {
-        "test_write_diagnosis_and_cli",
-        "test_contact_map_matches_full_simulation",
-    },
-    "test_toolpath.py": {"test_toolpath_cli_writes_every_file"},
-    "test_readme.py": {"test_readme_python_blocks_run"},
-    "test_cutsim.py": {"test_window_search_equals_the_exact_cut"},
-}
 
-
-@pytest.hookimpl(tryfirst=True)  # before -m deselects by marker
 def pytest_collection_modifyitems(config, items):
-    for item in items:
-        name = getattr(item, "originalname", item.name)
-        if name in SLOW_TESTS.get(item.path.name, ()):
-            item.add_marker(pytest.mark.slow)
     items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))  # stable: files stay whole

@@ -76,8 +76,7 @@ def score(cases, datum_points=None) -> dict:
         top = d.candidates[0] if d.candidates else None
         ok = top is not None and top.name == cls.__name__
         inside = ok and all(
-            top.params[p][1] <= v <= top.params[p][2]
-            for p, v in zip(cls().names, th, strict=True)
+            top.params[p][1] <= v <= top.params[p][2] for p, v in zip(cls().names, th, strict=True)
         )
         # At the floor: the residual less the datum frame's estimated error within 1.2x the
         # point noise, the frame's part consistent with the frame's covariance, and no

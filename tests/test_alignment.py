@@ -218,6 +218,7 @@ def test_coarse_datum_alignment_with_noise_is_a_good_start(sample_part, rng):
     assert all(f.centres.flatness > 0 for f in c.planes)
 
 
+@pytest.mark.slow
 def test_one_gross_outlier_on_a_datum_face_is_rejected_not_masked():
     """Known truth: 12 noisy points per datum face (the default world's former plan), one of them
     moved 0.5 to 1.5 mm along the face normal. A least-squares plane tilts towards it and
@@ -367,6 +368,7 @@ def test_alignment_through_a_points_file(sample_part, rng, tmp_path):
     assert res.labels == pts.labels[:175]
 
 
+@pytest.mark.slow
 def test_reported_covariance_is_calibrated(sample_part):
     """Mahalanobis distance of the error under the reported covariance, over 200 seeds of
     the paper's noise on the 25 x 7 plan: below the chi-square 99 % quantile in >= 97 %."""

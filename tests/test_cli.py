@@ -84,6 +84,7 @@ def test_part_info_writes_meshes_and_facts(sample_part_path, tmp_path):
     assert f"{facts['surface']['area_mm2']:.3f} mm^2" in res.output
 
 
+@pytest.mark.slow
 def test_demo_runs_on_the_bundled_sample(tmp_path):
     res = CliRunner().invoke(main, ["demo", "-o", str(tmp_path)])
     assert res.exit_code == 0, res.output

@@ -96,6 +96,7 @@ def test_nominal_cut_equals_the_envelope_check(xiong):
     assert len(mesh.faces) == 2 * 199 * 29
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["xiong2020-blade", "twisted-blade", "cylinder-section"])
 def test_window_search_equals_the_exact_cut(name):
     part = load_part(ROOT / "samples" / name / "part.toml")

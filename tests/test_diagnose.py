@@ -172,6 +172,7 @@ def test_generating_samples_match_brute_force():
     "case",
     ["runout", "wear", "tilt", "joint_offsets", "bending", "compliance", "force"],
 )
+@pytest.mark.slow
 def test_contact_map_matches_full_simulation(case):
     """Small parameter changes: the map's signature against two full simulations (execution
     and N-buffer cut) at the plan's points, agreement within 4 %."""
@@ -478,6 +479,7 @@ def test_bad_plugin_path_is_an_input_error(tmp_path):
         load_model(tmp_path / "model.toml")
 
 
+@pytest.mark.slow
 def test_write_diagnosis_and_cli(tmp_path):
     from click.testing import CliRunner
 

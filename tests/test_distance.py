@@ -21,6 +21,7 @@ from tests.conftest import ROOT
 from tests.reference import brute_force_foot_points, points_around
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("form", ["ruled", "bspline"])
 def test_distance_matches_brute_force_within_1e6_mm(sample_part, rng, form):
     surface = sample_part.surface if form == "ruled" else sample_part.surface.to_bspline_surface()

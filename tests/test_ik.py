@@ -24,6 +24,7 @@ def cell():
     return load_cell(CELL)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cell_path", CELLS, ids=[p.stem for p in CELLS])
 def test_flank_paths_of_every_sample_part_are_solved_exactly(cell_path, sample_part):
     cell = load_cell(cell_path)
@@ -57,6 +58,7 @@ def test_ik_round_trip_from_random_configurations(cell, rng):
         assert se3.rotation_angle(se3.invert(T_got) @ T) < 1e-8
 
 
+@pytest.mark.slow
 def test_unreachable_part_names_the_cl_indices(cell):
     import dataclasses
 

@@ -71,6 +71,7 @@ def armside(blade):
     return setup, run_method(setup, "armside", 3)
 
 
+@pytest.mark.slow
 def test_armside_ilc_removes_85_percent_of_the_error_within_3_iterations(armside):
     setup, run = armside
     e0 = run.errors_true[0]
@@ -87,6 +88,7 @@ def test_armside_ilc_removes_85_percent_of_the_error_within_3_iterations(armside
     assert h[1] < 0.3 * h[0] and h[run.result.best] <= 0.15 * h[0]
 
 
+@pytest.mark.slow
 def test_armside_corrected_program_cuts_a_better_surface(armside):
     setup, run = armside
     part = setup.part
@@ -106,6 +108,7 @@ def test_armside_corrected_program_cuts_a_better_surface(armside):
     assert np.percentile(e1, 90) < np.percentile(e0, 90)
 
 
+@pytest.mark.slow
 def test_force_ilc_halves_the_dynamic_error_and_leaves_the_offset(blade):
     part, world, prog = blade
     head = _head(prog, 3.0, speed=2.0)  # twice the feed: a dynamic error worth learning
@@ -153,6 +156,7 @@ def norm_optimal_above(fast_moves):
     return setup, run_method(setup, "norm-optimal", 3, q_cutoff_hz=40.0)
 
 
+@pytest.mark.slow
 def test_norm_optimal_converges_with_q_above_the_first_elastic_mode(norm_optimal_above):
     setup, above = norm_optimal_above
     cell = setup.cell
@@ -187,6 +191,7 @@ def test_els_ilc_reaches_its_low_error_within_3_iterations(blade):
     assert run.result.rms[3] < 0.3 * run.result.rms[0]
 
 
+@pytest.mark.slow
 def test_divergence_stops_and_keeps_the_best_program(norm_optimal_above):
     # A norm-optimal step four times the model's inverse overshoots: the error grows and
     # the run stops with the uncorrected program as the best one.
@@ -219,6 +224,7 @@ def test_divergence_stops_and_keeps_the_best_program(norm_optimal_above):
     np.testing.assert_allclose(run.program.q, fast_moves.q, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_files(armside, tmp_path):
     _setup, run = armside
     files = write_ilc(run, tmp_path / "lib", "blade")

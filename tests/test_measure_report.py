@@ -128,6 +128,7 @@ def dense_scan():
     return part, sim, measure(part, sim.points)
 
 
+@pytest.mark.slow
 def test_dense_scan_rejects_every_gross_outlier(dense_scan):
     """A knock that moves the ball sideways puts its foot point outside the plan's rows,
     alone in an end span of a fine field: the field passes through it (its leverage is
@@ -145,6 +146,7 @@ def test_dense_scan_rejects_every_gross_outlier(dense_scan):
     assert h.sum() == pytest.approx(m.decomposition.final.rank, rel=1e-6)  # trace of the hat
 
 
+@pytest.mark.slow
 def test_moran_weights_over_foot_points_keep_white_noise_white(dense_scan):
     """The measurement error alone (measured less machined error: white probing noise plus
     the datum frame's rigid error, projected out) is not a spatial pattern over the foot

@@ -117,6 +117,7 @@ def _linear_response(gain):
     return response
 
 
+@pytest.mark.slow
 def test_model_gain_is_recovered_and_divides_the_mirror():
     """With a cut that gives back 40 % of every envelope change (gain 0.6), the gain is
     found from the probe, and the compensation divided by it leaves the predicted error
@@ -321,6 +322,7 @@ def test_frame_free_tests_take_the_stated_path_wander_as_noise(default_cut):
     assert frame_free_tests(part, replace(m, error=e + big), wander)[1] >= 2.33
 
 
+@pytest.mark.slow
 def test_loop_cuts_the_program_that_program_fn_returns():
     """The hook for an ILC- or tracker-corrected program: the loop cuts what program_fn
     returns. A 0.2 mrad turn of joint 1 moves the tool about 0.5 mm sideways at the KR 210's
@@ -463,6 +465,7 @@ def test_gain_scale_is_the_maximum_likelihood_scale():
         assert b == pytest.approx(ref, abs=2e-3)
 
 
+@pytest.mark.slow
 def test_repeat_scale_is_the_spread_of_repeat_cuts_against_the_stated_noise(default_cut):
     """Parts whose rigid parts differ by draws of N(0, c R): the scale is tr(R^-1 S) / 6 of
     their sample covariance S (c = 2: 2 within 5 % over 400 parts), never below 1."""
@@ -541,6 +544,7 @@ def _noise_draws(part, m, noise, shared, white, k, seed):
     return out
 
 
+@pytest.mark.slow
 def test_shared_noise_recovers_a_known_error_along_the_rulings(twisted_measured):
     """Known truth: repeat measurements that differ by the frame's error, 8 um of white
     noise and 15 um shared by the points cut at one instant (0.2 s): maximum likelihood
@@ -559,6 +563,7 @@ def test_shared_noise_recovers_a_known_error_along_the_rulings(twisted_measured)
     assert s0 < 0.003 and info0["loglik_gain"] < 3
 
 
+@pytest.mark.slow
 def test_frame_free_tests_take_the_shared_error_as_noise(twisted_measured):
     """Noise alone, with 15 um moving each ruling whole and 20 um of white noise: counted
     as noise the frame-out Moran Z is a standard normal (mean of 10 draws within 1 of 0);

@@ -136,6 +136,7 @@ def test_rapid_structure(program, tmp_path):
     assert text.count("ENDPROC") == 1 + math.ceil(len(program) / 400)
 
 
+@pytest.mark.slow
 def test_program_cli_on_every_sample_part(sample_part_path, tmp_path):
     res = CliRunner().invoke(
         main,
@@ -158,6 +159,7 @@ def test_program_cli_on_every_sample_part(sample_part_path, tmp_path):
     assert (out / "program_report.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
 def test_program_cli_names_unreachable_poses(tmp_path):
     text = CELL.read_text().replace("xyz = [1800.0, 0.0, 700.0]", "xyz = [6000.0, 0.0, 700.0]")
     cell = tmp_path / "far.toml"

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import re
 
+import pytest
+
 from tests.conftest import ROOT
 
 README = ROOT / "README.md"
@@ -43,6 +45,7 @@ def _anchors(path) -> set[str]:
     return out
 
 
+@pytest.mark.slow
 def test_readme_python_blocks_run(monkeypatch, capsys):
     blocks = [(p, code) for p in _pages() for code in PYTHON_BLOCK.findall(p.read_text())]
     assert any(p == README for p, _ in blocks)

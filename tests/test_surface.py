@@ -44,6 +44,7 @@ def test_area_quadrature_converges(sample_part):
     assert surface_area(s, per_span=8) == pytest.approx(surface_area(s, per_span=48), rel=1e-8)
 
 
+@pytest.mark.slow
 def test_tessellated_area_approaches_integrated_area(sample_part):
     s = sample_part.surface
     exact = surface_area(s)

@@ -238,6 +238,7 @@ def test_plan_warns_when_the_fit_cannot_converge():
     assert any("did not converge" in w for w in path.warnings)
 
 
+@pytest.mark.slow
 def test_toolpath_cli_writes_every_file(sample_part_path, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -29,6 +29,7 @@ def _run(tmp, world):
     return tmp / "xiong2020-blade"
 
 
+@pytest.mark.slow
 def test_same_seed_same_files_other_seed_other_noise_only(tmp_path):
     a = _run(tmp_path / "a", WORLD)
     b = _run(tmp_path / "b", WORLD)
@@ -49,6 +50,7 @@ def test_same_seed_same_files_other_seed_other_noise_only(tmp_path):
     assert ta["effects"] == tc["effects"]
 
 
+@pytest.mark.slow
 def test_simulated_measurement_files(tmp_path):
     out = _run(tmp_path, WORLD)
     pts = read_points(out / "points.csv")
