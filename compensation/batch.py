@@ -82,12 +82,13 @@ def compensate_file(
     :data:`SUMMARY_COLUMNS`). Bad input gives status "failed" with the reason."""
     from cam.errors import InputFileError
     from cam.part import load_part
-    from compensation.mirror import COMPENSATION_PATCHES, compensated_program
+    from compensation.mirror import COMPENSATION_PATCHES, compensate_path
     from compensation.report import write_compensation
     from metrology.importers import load_points
     from metrology.report import measure
     from robotprog.cell import load_cell
     from robotprog.ik import IKError
+    from robotprog.program import program_like
 
     row = dict.fromkeys(SUMMARY_COLUMNS, "")
     row.update(input=str(points_file), output=str(out_dir))
@@ -110,10 +111,10 @@ def compensate_file(
             ok = m.valid
             region = ((m.u[ok].min(), m.u[ok].max()), (m.v[ok].min(), m.v[ok].max()))
             nominal, nominal_ik = _nominal(part, cell)
-            # The arm as on the nominal path, where the measured part was cut.
-            comp, prog, sol = compensated_program(
-                part, cell, m.decomposition.field, nominal, nominal_ik, region=region
-            )
+            comp = compensate_path(part, m.decomposition.field, nominal, region=region)
+        # The arm as on the nominal path, where the measured part was cut (outside the
+        # capture, which records what the measurement and the path fit warn of).
+        prog, sol = program_like(cell, comp.path.cl, nominal.cl, nominal_ik)
     except (InputFileError, IKError, ValueError) as exc:
         msg = str(exc).replace("\n", " ")
         row.update(

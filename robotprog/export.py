@@ -18,6 +18,7 @@ import numpy as np
 
 from cam import atomic
 from cam.errors import InputFileError
+from robotprog.formats import PROGRAM_CHUNK, PROGRAM_FORMATS
 from robotprog.program import RobotProgram
 
 __all__ = [
@@ -35,10 +36,6 @@ __all__ = [
 ]
 
 CSV_HEADER = "# robomill-joints v1"
-PROGRAM_FORMATS = ("csv", "krl", "rapid")
-# Points per KRL subprogram and per RAPID PROC: controllers load and scan long programs
-# slowly and cap a module's size; 2000 motions stays well inside both.
-PROGRAM_CHUNK = 2000
 
 
 @dataclass(frozen=True, eq=False)

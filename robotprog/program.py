@@ -20,6 +20,7 @@ from robotprog.cell import Cell, tool_poses
 from robotprog.ik import PathIK, ik, same_configuration, solve_path
 
 __all__ = [
+    "NOMINAL_CHECK_GRID",
     "RobotProgram",
     "build_program",
     "nominal_program",

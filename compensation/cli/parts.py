@@ -20,7 +20,7 @@ from cam.surface import surface_area, tessellate
 from cam.toolpath import ToolPathError, ToolPathWarning
 from compensation.cli.base import shown
 from compensation.cli.options import FILE, cell_option, out_option, part_argument, setting
-from robotprog.export import PROGRAM_CHUNK, PROGRAM_FORMATS
+from robotprog.formats import PROGRAM_CHUNK, PROGRAM_FORMATS
 
 __all__ = [
     "part_info",

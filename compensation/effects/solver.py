@@ -135,13 +135,13 @@ class BoundedGLS:
         def jf(x):
             return Jw0 if constant else -whiten(np.hstack([jacobian(x[:p]), J]))
 
+        width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
         best = None
         for s in self.starts:
             x0 = np.clip(np.r_[s, np.zeros(q)], lo, hi)
-            # Strictly inside the bounds.
-            x0 = np.where(
-                x0 == lo, lo + 1e-9 * (hi - lo), np.where(x0 == hi, hi - 1e-9 * (hi - lo), x0)
-            )
+            # Strictly inside the bounds (a step of 1e-9 of the width; of 1e-9 where a
+            # bound is infinite).
+            x0 = np.where(x0 == lo, lo + 1e-9 * width, np.where(x0 == hi, hi - 1e-9 * width, x0))
             r = least_squares(
                 fun, x0, jac=jf, bounds=(lo, hi), x_scale="jac", max_nfev=self.max_nfev
             )
