@@ -165,10 +165,8 @@ def compensate_path(
         warnings.simplefilter("always", ToolPathWarning)
         if previous is None:
             previous = plan_tool_path(part, grid=grid, check_grid=check_grid)
-        # The flank's offset, also where a design point lies beyond the cutter's end face:
-        # along the tip curve a compensated cutter that slid along its axis otherwise
-        # reports the distance to its end edge, and the targets there step by up to
-        # 0.3 mm (the second compensation of twisted-blade then missed them by 0.1 mm).
+        # The flank's offset, also where a design point lies beyond the cutter's end face
+        # (the end edge's distance steps along the tip curve: docs/methods/compensation.md).
         c = envelope_offset(previous, U, V, extend=part.tool.radius)
 
         # Beyond the region the field is held at its edge value along the cut: targets

@@ -38,8 +38,7 @@ def time_factor(t: np.ndarray, tau: float) -> np.ndarray:
     (exponential) process at times t (k,) s with correlation time tau s: F F^T ~
     exp(-|t_i - t_j| / tau) (:func:`compensation.effects.library.smooth_noise`). The
     kernel is eigendecomposed on a time grid of tau / 8 (interpolated linearly to t),
-    keeping the components that carry 99.8 % of its trace (off by 1.8 % of its norm in
-    the test of :func:`path_factor`)."""
+    keeping the components that carry 99.8 % of its trace (docs/methods/diagnosis.md)."""
     t = np.asarray(t, float)
     if t.size == 0:
         return np.zeros((0, 0))
