@@ -4,6 +4,7 @@ derivatives, SE(3) helpers, part files."""
 from cam.bspline import BSplineCurve, BSplineSurface
 from cam.distance import FootPoints, control_point_jacobian, rigid_motion_jacobian, signed_distance
 from cam.errors import InputFileError
+from cam.outdir import OutputFolder, safe_name
 from cam.part import Part, load_part
 from cam.ruled import RuledSurface, RuledSurfaceFacts, ruled_surface_facts
 from cam.surface import Surface, SurfaceDerivatives, Tessellation, surface_area, tessellate
@@ -13,6 +14,7 @@ __all__ = [
     "BSplineSurface",
     "FootPoints",
     "InputFileError",
+    "OutputFolder",
     "Part",
     "RuledSurface",
     "RuledSurfaceFacts",
@@ -23,6 +25,7 @@ __all__ = [
     "load_part",
     "rigid_motion_jacobian",
     "ruled_surface_facts",
+    "safe_name",
     "signed_distance",
     "surface_area",
     "tessellate",

@@ -349,8 +349,11 @@ class BSplineSurface:
         (u0, u1), (v0, v1) = self.domain
         spans_u = self.span_breaks_u.size - 1
         spans_v = self.span_breaks_v.size - 1
-        nu_s = max(int(np.ceil(lu / spacing)) + 1, 4 * spans_u + 1, 9)
-        nv_s = max(int(np.ceil(lv / spacing)) + 1, 4 * spans_v + 1, 9)
+        # At least 4 samples per knot span, capped at 4 times the spacing's count so that the
+        # grid grows with the surface's size over the spacing, not with its control points.
+        n_u, n_v = int(np.ceil(lu / spacing)), int(np.ceil(lv / spacing))
+        nu_s = max(n_u + 1, min(4 * spans_u, 4 * n_u) + 1, 9)
+        nv_s = max(n_v + 1, min(4 * spans_v, 4 * n_v) + 1, 9)
         return np.linspace(u0, u1, nu_s), np.linspace(v0, v1, nv_s)
 
 

@@ -26,6 +26,7 @@ __all__ = [
     "ENTRY",
     "EXIT",
     "CutterLocations",
+    "check_cl_for_part",
     "closest_on_curve",
     "cutter_locations",
     "read_cl",
@@ -230,18 +231,55 @@ def write_cl(path: str | Path, cl: CutterLocations, comments: dict[str, str] | N
     return atomic.write_text(path, "\n".join(lines) + "\n")
 
 
+def check_cl_for_part(path: str | Path, cl: CutterLocations, part) -> None:
+    """Refuse (InputFileError) a CL file read from ``path`` that is not a path for ``part``
+    (a :class:`cam.part.Part`): its ``# part:`` comment names another part, or its tips lie
+    farther outside the part's stock box than a tool diameter plus 10 mm (another part's
+    path, or a path in other units). Entry and exit moves stay within a radius + 2 mm."""
+    path = Path(path)
+    with path.open(encoding="utf-8") as f:
+        for no, line in enumerate(f, start=1):
+            if not line.startswith("#"):
+                break
+            if line.startswith("# part:"):
+                named = line.split(":", 1)[1].strip()
+                if named and named != part.name:
+                    raise InputFileError(
+                        path, "part", f"the path was planned for {named!r}, not {part.name!r}", no
+                    )
+    outside = np.maximum(np.maximum(part.stock.min - cl.tip, cl.tip - part.stock.max), 0.0)
+    far = np.linalg.norm(outside, axis=1)
+    allowed = part.tool.diameter + 10.0
+    if far.max() > allowed:
+        k = int(np.argmax(far))
+        raise InputFileError(
+            path,
+            "x,y,z",
+            f"pose {k} lies {far[k]:.4g} mm outside the part's stock box (at most {allowed:g} "
+            "mm): a path of another part, or in other units than mm?",
+        )
+
+
 def read_cl(path: str | Path) -> CutterLocations:
-    """Read a CL file; raises InputFileError naming the line of any problem."""
+    """Read a CL file; raises InputFileError naming the line of any problem (also a path
+    of fewer than two distinct poses, or a feed that is not positive)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except OSError as exc:
         raise InputFileError(path, "", f"cannot read file ({exc})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise InputFileError(
+            path, "", f"not UTF-8 text (byte {exc.start}: {raw[exc.start : exc.start + 1]!r})", line
+        ) from None
     lines = text.splitlines()
     if not lines or lines[0].strip() != CL_HEADER:
         raise InputFileError(path, "", f"first line must be '{CL_HEADER}'", 1)
     kinds = None
-    rows, header_seen = [], False
+    rows, row_lines, header_seen = [], [], False
     for no, line in enumerate(lines, start=1):
         if line.startswith("#"):
             if line.startswith("# poses:"):
@@ -262,23 +300,30 @@ def read_cl(path: str | Path) -> CutterLocations:
         except ValueError:
             raise InputFileError(path, "", "values must be numbers", no) from None
         if not np.all(np.isfinite(vals)):
-            raise InputFileError(path, "", "NaN or infinity", no)
+            col = _COLUMNS[int(np.argmin(np.isfinite(vals)))]
+            raise InputFileError(path, col, "NaN or infinity", no)
         if int(vals[0]) != len(rows):
             raise InputFileError(path, "index", f"expected {len(rows)}, got {parts[0]}", no)
+        if vals[9] <= 0:
+            raise InputFileError(path, "feed", f"must be > 0 mm/min, got {parts[9].strip()}", no)
+        if rows and vals[1] < rows[-1][1]:
+            raise InputFileError(path, "t", "time stamps must not decrease", no)
         rows.append(vals)
+        row_lines.append(no)
     if not rows:
         raise InputFileError(path, "", "no poses")
     a = np.array(rows)
+    if len(a) < 2:
+        raise InputFileError(path, "", "one pose is no path: need at least 2", row_lines[0])
+    if np.all(np.ptp(a[:, 3:9], axis=0) == 0):
+        raise InputFileError(
+            path, "x,y,z,i,j,k", "all poses are equal: the path does not move", row_lines[-1]
+        )
     axis = a[:, 6:9]
     norm = np.linalg.norm(axis, axis=1)
     if np.any(np.abs(norm - 1) > 1e-6):
         bad = int(np.argmax(np.abs(norm - 1) > 1e-6))
-        raise InputFileError(
-            path,
-            "i,j,k",
-            "tool axis is not a unit vector",
-            lines.index(next(x for x in lines if x.startswith(f"{bad},"))) + 1,
-        )
+        raise InputFileError(path, "i,j,k", "tool axis is not a unit vector", row_lines[bad])
     kind = np.full(len(a), CUT, dtype=np.int8)
     if kinds:
         nums = [int(x) for x in re.findall(r"\d+", kinds)]

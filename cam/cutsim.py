@@ -157,16 +157,23 @@ def simulate_cut(
         samples = (tips[:, None, :] + sl[None, :, None] * axes[:, None, :]).reshape(-1, 3)
         tree = cKDTree(samples)
         reach = R.max() + half + step / 2 + 1e-9
-        for lo in range(0, len(P), chunk):
-            pairs = cKDTree(mid[lo : lo + chunk]).sparse_distance_matrix(
+        # About three axis samples of a pose lie within reach of a dexel, and the entry
+        # depends on the pose only: a (rows, m) mask keeps one pair per (dexel, pose).
+        rows = max(1, min(chunk, _MASK_CELLS // max(m, 1)))
+        for lo in range(0, len(P), rows):
+            pairs = cKDTree(mid[lo : lo + rows]).sparse_distance_matrix(
                 tree, reach, output_type="ndarray"
             )
-            i = pairs["i"].astype(np.int64)
-            j = pairs["j"] // n_s
+            near = np.zeros((min(rows, len(P) - lo), m), bool)
+            near[pairs["i"], pairs["j"] // n_s] = True
+            i, j = np.nonzero(near)  # sorted by dexel
+            if i.size == 0:
+                continue
             g = lo + i
             s = dexel_cylinder_entry(P[g], N[g], tips[j], axes[j], R[j], L)
             s = np.where(s <= allowance, s, np.inf)
-            np.minimum.at(entry, g, s)
+            first = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
+            entry[g[first]] = np.minimum.reduceat(s, first)
     error = np.clip(np.minimum(entry, allowance), -depth, allowance)
     return CutResult(u, v, P, N, error, np.isfinite(entry), float(allowance), float(depth))
 
@@ -255,3 +262,4 @@ def _window_entries(
 
 
 _NEAR = 4  # coarse strides each side of an interpolated seed
+_MASK_CELLS = 1 << 22  # (dexel, pose) cells of the culling mask per chunk: 4 MB

@@ -62,9 +62,10 @@ def read_toml(path: str | Path) -> tuple[str, dict]:
         m = re.search(r"\(at line (\d+), column (\d+)\)", str(exc))
         problem = re.sub(r"\s*\(at line \d+, column \d+\)", "", str(exc))
         where = f" (column {m.group(2)})" if m else ""
-        raise InputFileError(
-            path, "", f"not valid TOML: {problem}{where}", int(m.group(1)) if m else None
-        ) from None
+        line = int(m.group(1)) if m else None
+        if line is None and "end of document" in problem:  # a truncated file: its last line
+            line = len(text.splitlines()) or None
+        raise InputFileError(path, "", f"not valid TOML: {problem}{where}", line) from None
 
 
 def check_header(path: Path, text: str, data: dict, schema: str, allowed: set[str]) -> None:

@@ -10,7 +10,10 @@ read.
 
 from __future__ import annotations
 
+import json
 import math
+import re
+import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -116,6 +119,14 @@ class Part:
     datums: tuple[DatumPlane, ...]
     path: Path | None = None
 
+    @property
+    def file_name(self) -> str:
+        """The part's name as a file or folder name (:func:`cam.outdir.safe_name`): what an
+        output path uses, never ``name`` itself."""
+        from cam.outdir import safe_name
+
+        return safe_name(self.name, "part")
+
 
 _SECTIONS = {
     "": {"format", "version", "name", "description", "units"},
@@ -154,6 +165,59 @@ _SECTIONS = {
     "datum": {"name", "role", "point", "normal"},
 }
 _RULED_KEYS = {"type", "outward", "degree", "knots", "p", "q"}
+
+
+@dataclass(frozen=True)
+class _Limit:
+    """The physical range of one numeric field: lo <= x <= hi, strict at an open end."""
+
+    lo: float
+    hi: float
+    unit: str
+    why: str
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def problem(self, x: float) -> str | None:
+        """None when ``x`` lies in the range, else the reason, with the unit."""
+        under = x <= self.lo if self.lo_open else x < self.lo
+        over = x >= self.hi if self.hi_open else x > self.hi
+        if not (under or over):
+            return None
+        unit = f" {self.unit}" if self.unit else ""
+        low = f"above {self.lo:g}" if self.lo_open else f"at least {self.lo:g}"
+        high = f"below {self.hi:g}" if self.hi_open else f"at most {self.hi:g}"
+        return f"must be {low} and {high}{unit} ({self.why}), got {x:g}{unit}"
+
+
+# The range of each numeric field (docs/formats.md, "Ranges", says where each bound comes from).
+_LIMITS = {
+    ("tool", "diameter"): _Limit(0.01, 100.0, "mm", "a real end mill's diameter"),
+    ("tool", "flute_length"): _Limit(0.01, 300.0, "mm", "a real end mill's length of cut"),
+    ("tool", "stick_out"): _Limit(0.01, 500.0, "mm", "a real end mill's overhang"),
+    ("tool", "flutes"): _Limit(1, 20, "", "the flutes of a real end mill"),
+    ("tool", "helix_angle_deg"): _Limit(
+        0.0, 90.0, "degrees", "at 90 degrees a flute runs round the tool", hi_open=True
+    ),
+    ("tool", "youngs_modulus_n_per_mm2"): _Limit(
+        1e4, 1.2e6, "N/mm^2", "from below any metal to diamond"
+    ),
+    ("cutting", "spindle_speed_rpm"): _Limit(
+        0.0, 200_000.0, "rpm", "the fastest milling spindles", lo_open=True
+    ),
+    ("cutting", "feed_mm_per_min"): _Limit(
+        0.0, 120_000.0, "mm/min", "2 m/s, a fast machine's top feed", lo_open=True
+    ),
+    ("material", "k_tc_n_per_mm2"): _Limit(0.0, 2e4, "N/mm^2", "4x the hardest alloys' value"),
+    ("material", "k_rc_n_per_mm2"): _Limit(0.0, 2e4, "N/mm^2", "4x the hardest alloys' value"),
+    ("material", "k_te_n_per_mm"): _Limit(0.0, 1e3, "N/mm", "10x the largest measured value"),
+    ("material", "k_re_n_per_mm"): _Limit(0.0, 1e3, "N/mm", "10x the largest measured value"),
+}
+# Coordinates (mm) and the other array entries (knots, datum normals): 1 km, larger than any
+# robot cell, and far from where squares and cross products overflow.
+_COORDINATE_LIMIT = 1e6
+# Datum names end up in labels (``datum_<name>``) and file names.
+_DATUM_NAME = re.compile(r"[A-Za-z0-9_-]{1,32}")
 _BSPLINE_KEYS = {"type", "outward", "degree_u", "degree_v", "knots_u", "knots_v", "control_points"}
 
 
@@ -210,6 +274,9 @@ class _Reader:
             self.fail(table, key, f"must be positive, got {x!r}", index)
         if nonneg and x < 0:
             self.fail(table, key, f"must not be negative, got {x!r}", index)
+        limit = _LIMITS.get((table, key))
+        if limit is not None and (problem := limit.problem(x)):
+            self.fail(table, key, problem, index)
         return int(x) if integer else float(x)
 
     def string(self, table, t, key, *, choices=None, index=0, default=...) -> str:
@@ -220,13 +287,25 @@ class _Reader:
             self.fail(table, key, f"must be one of {', '.join(choices)}; got {x!r}", index)
         return x
 
-    def array(self, table, t, key, shape: tuple, index=0) -> np.ndarray:
-        """Numeric array; ``shape`` uses None for free sizes, e.g. (None, 3)."""
+    def array(self, table, t, key, shape: tuple, index=0, unit="mm") -> np.ndarray:
+        """Numeric array, each entry within +-1e6 ``unit``; ``shape`` uses None for free
+        sizes, e.g. (None, 3)."""
         x = self.get(table, t, key, index)
         want = "x".join("n" if s is None else str(s) for s in shape)
         try:
-            a = np.array(x, dtype=float)
-        except (TypeError, ValueError):
+            raw = np.array(x)  # no dtype: numpy would turn the string "-65" into -65.0
+        except (TypeError, ValueError):  # ragged
+            raw = None
+        # A boolean among numbers becomes 1.0 or 0.0 in numpy: looked for in the lists.
+        if raw is None or raw.dtype.kind not in "iuf" or _has_bool(x, raw.ndim):
+            bad = _non_number(x)
+            if bad is not None:
+                self.fail(table, key, f"must be numbers, got {bad[1]!r}{bad[0]}", index)
+        try:
+            a = None if raw is None else raw.astype(float)
+        except (TypeError, ValueError, OverflowError):
+            a = None
+        if a is None:
             problem = f"must be numbers of shape {want}"
             if isinstance(x, list) and len(shape) == 2 and shape[1] is not None:
                 for i, row in enumerate(x):
@@ -244,7 +323,40 @@ class _Reader:
             )
         if not np.all(np.isfinite(a)):
             self.fail(table, key, "contains NaN or infinity", index)
+        if a.size and (worst := float(np.max(np.abs(a)))) > _COORDINATE_LIMIT:
+            at = np.unravel_index(int(np.argmax(np.abs(a))), a.shape)
+            where = f" (row {at[0] + 1})" if a.ndim > 1 else ""
+            u = f" {unit}" if unit else ""
+            self.fail(
+                table,
+                key,
+                f"has a value of magnitude {worst:g}{u}{where}, beyond "
+                f"{_COORDINATE_LIMIT:g}{u} (larger than any robot cell)",
+                index,
+            )
         return a
+
+
+def _has_bool(x, depth: int) -> bool:
+    """Whether the regular nested lists ``x`` (``depth`` levels) hold a boolean."""
+    for _ in range(depth - 1):
+        x = [v for row in x for v in row]
+    return any(v is True or v is False for v in x) if depth else isinstance(x, bool)
+
+
+def _non_number(x, where: str = "") -> tuple[str, Any] | None:
+    """The first entry of nested lists ``x`` that is not a number (a string, a boolean, a
+    table) and where it is (" (row i)"), or None."""
+    if isinstance(x, list):
+        for i, item in enumerate(x):
+            kind = "row" if isinstance(item, list) else "entry"
+            found = _non_number(item, where or f" ({kind} {i + 1})")
+            if found is not None:
+                return found
+        return None
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return where, x
+    return None
 
 
 def _check_count(r: _Reader, key: str, knots, degree: int, users, what="control points"):
@@ -271,15 +383,15 @@ def _surface(r: _Reader) -> RuledSurface | BSplineSurface:
     ]
     if kind == "ruled":
         k = r.number("surface", t, "degree", positive=True, integer=True)
-        knots = r.array("surface", t, "knots", (None,))
+        knots = r.array("surface", t, "knots", (None,), unit="")
         p = r.array("surface", t, "p", (None, 3))
         q = r.array("surface", t, "q", (None, 3))
         _check_count(r, "knots", knots, k, (("p", p.shape[0]), ("q", q.shape[0])))
         return RuledSurface(BSplineCurve(knots, p, k), BSplineCurve(knots, q, k), outward)
     ku = r.number("surface", t, "degree_u", positive=True, integer=True)
     kv = r.number("surface", t, "degree_v", positive=True, integer=True)
-    tu = r.array("surface", t, "knots_u", (None,))
-    tv = r.array("surface", t, "knots_v", (None,))
+    tu = r.array("surface", t, "knots_u", (None,), unit="")
+    tv = r.array("surface", t, "knots_v", (None,), unit="")
     c = r.array("surface", t, "control_points", (None, None, 3))
     _check_count(r, "knots_u", tu, ku, (("control_points", c.shape[0]),), "rows in u")
     _check_count(r, "knots_v", tv, kv, (("control_points", c.shape[1]),), "columns in v")
@@ -300,9 +412,19 @@ def _datums(r: _Reader) -> tuple[DatumPlane, ...]:
     for i, d in enumerate(entries):
         r.unknown("datum", d, index=i)
         name = r.string("datum", d, "name", index=i)
+        if not _DATUM_NAME.fullmatch(name):
+            r.fail(
+                "datum",
+                "name",
+                f"{_printable(name)!r} must be 1 to 32 letters, digits, _ or - (it names "
+                "point features datum_<name> and output files)",
+                i,
+            )
+        if name in (seen := [d.name for d in out]):
+            r.fail("datum", "name", f"{name!r} is already the name of datum[{seen.index(name)}]", i)
         role = r.string("datum", d, "role", choices=("primary", "secondary", "tertiary"), index=i)
         point = r.array("datum", d, "point", (3,), index=i)
-        normal = r.array("datum", d, "normal", (3,), index=i)
+        normal = r.array("datum", d, "normal", (3,), index=i, unit="")
         length = np.linalg.norm(normal)
         if length < 1e-9:
             r.fail("datum", "normal", "must not be the zero vector", i)
@@ -370,6 +492,19 @@ def _rows(a: np.ndarray, indent: str = "    ") -> str:
     return "[\n" + inner + ",\n]"
 
 
+def _printable(text: str) -> str:
+    """``text`` with each control character (tab, newline, ESC, NUL ...) as its escape."""
+    return "".join(
+        c.encode("unicode_escape").decode("ascii") if unicodedata.category(c) == "Cc" else c
+        for c in text
+    )
+
+
+def _toml_string(text: str) -> str:
+    """``text`` as a TOML basic string (JSON's escapes are TOML's; DEL escaped too)."""
+    return json.dumps(text, ensure_ascii=False).replace("\x7f", "\\u007f")
+
+
 def dump_surface(surface: RuledSurface, name: str, description: str = "") -> str:
     """TOML text of a ruled surface in the ``robomill-surface`` v1 schema."""
     if surface.p.degree != surface.q.degree or not np.array_equal(surface.p.knots, surface.q.knots):
@@ -377,8 +512,8 @@ def dump_surface(surface: RuledSurface, name: str, description: str = "") -> str
     knots = ", ".join(repr(float(x)) for x in surface.p.knots)  # exact: knots must stay distinct
     outward = "du_x_dv" if surface.outward == 1 else "dv_x_du"
     return (
-        f'format = "{SURFACE_SCHEMA}"\nversion = {SCHEMA_VERSION}\nname = "{name}"\n'
-        f'description = "{description}"\nunits = "mm"\n\n[surface]\ntype = "ruled"\n'
+        f'format = "{SURFACE_SCHEMA}"\nversion = {SCHEMA_VERSION}\nname = {_toml_string(name)}\n'
+        f'description = {_toml_string(description)}\nunits = "mm"\n\n[surface]\ntype = "ruled"\n'
         f'outward = "{outward}"\ndegree = {surface.p.degree}\nknots = [{knots}]\n'
         f"p = {_rows(surface.p.control_points)}\nq = {_rows(surface.q.control_points)}\n"
     )
@@ -391,7 +526,8 @@ def load_part(path: str | Path) -> Part:
     r = _Reader(path, text, data)
     top = data
     _header(r, SCHEMA, set(_SECTIONS) - {""})
-    name = r.string("", top, "name")
+    # Shown on terminals and in plots: control characters as their escapes, never raw.
+    name = _printable(r.string("", top, "name"))
     description = r.string("", top, "description", default="")
 
     surface = _surface(r)

@@ -113,7 +113,12 @@ class RuledSurface:
         )
 
     def ruling_samples(self, spacing: float) -> np.ndarray:
-        """u values, at least 4 per knot span, with neighbouring rulings about ``spacing`` apart."""
+        """u values with neighbouring rulings about ``spacing`` apart (mm), at least 8.
+
+        Also at least 4 per knot span plus every span break, but never more than 4 times the
+        count the spacing asks for: the number of samples is bounded by the surface's size
+        over ``spacing``, not by its number of control points.
+        """
         b = self.span_breaks_u
         u_fine = np.linspace(b[0], b[-1], 64 * (b.size - 1) + 1)
         chord = np.maximum(
@@ -121,9 +126,11 @@ class RuledSurface:
             np.linalg.norm(np.diff(self.q.evaluate(u_fine), axis=0), axis=1),
         )
         cum = np.concatenate([[0.0], np.cumsum(chord)])
-        n = max(int(np.ceil(cum[-1] / spacing)), 4 * (b.size - 1), 8)
+        n_len = int(np.ceil(cum[-1] / spacing))
+        n = max(n_len, min(4 * (b.size - 1), 4 * n_len), 8)
         u = np.interp(np.linspace(0, cum[-1], n + 1), cum, u_fine)
-        return np.union1d(u, b)
+        # Breaks denser than the samples add nothing the spacing bound needs.
+        return np.union1d(u, b) if b.size <= n + 1 else u
 
     def sample_grid(self, spacing: float) -> tuple[np.ndarray, np.ndarray]:
         length = np.linalg.norm(self.q.control_points.mean(0) - self.p.control_points.mean(0))

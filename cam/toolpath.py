@@ -268,22 +268,29 @@ def _pick_solver(solver: str | None) -> str:
     if solver:
         return solver
     installed = cp.installed_solvers()
-    # Clarabel first: highspy prints a banner on stdout whenever a solver object is made.
-    for s in ("CLARABEL", "HIGHS"):
+    for s in ("HIGHS", "CLARABEL"):
         if s in installed:
             return s
     raise RuntimeError("neither HiGHS nor Clarabel is installed for cvxpy")
 
 
+# HiGHS's interior-point method without crossover: like Clarabel's, its step lies inside
+# the optimal face of the LP (the targets leave the step free in some directions, where a
+# simplex vertex would push control points to the trust region's bounds), at a tenth of
+# Clarabel's time on these dense LPs (docs/methods/toolpath.md). output_flag: quiet.
+_OPTIONS = {
+    "HIGHS": {"highs_options": {"solver": "ipm", "run_crossover": "off", "output_flag": False}},
+}
+
+
 def _solve(prob: cp.Problem, solver: str) -> None:
     """Solve quietly; if the chosen solver breaks down, try the other LP solver once."""
-    opts = {"output_flag": False} if solver == "HIGHS" else {}
     try:
-        prob.solve(solver=solver, **opts)
+        prob.solve(solver=solver, **_OPTIONS.get(solver, {}))
     except cp.error.SolverError:
         other = "CLARABEL" if solver == "HIGHS" else "HIGHS"
         try:
-            prob.solve(solver=other, **({"output_flag": False} if other == "HIGHS" else {}))
+            prob.solve(solver=other, **_OPTIONS.get(other, {}))
         except cp.error.SolverError:
             pass  # prob.status tells the caller
 

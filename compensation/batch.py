@@ -1,29 +1,53 @@
 """Batch compensation of measured point files (what ``robomill compensate`` runs).
 
-One input point file -> one output folder: the measurement report (aligned points, error
-maps, alignment), the compensated tool path (CL file) and robot program (joint CSV, KRL,
-RAPID, reachability report), and ``compensation.json``. Inputs run in parallel worker
-processes; a failing input is reported with its reason and does not stop the others.
-An input whose output folder holds a ``compensation.json`` made from the same bytes of
-the input, part and cell files is skipped unless ``force``. Inputs are only read;
-every output is written atomically.
+One input point file -> one output folder (:func:`folder_names`: its path relative to the
+inputs' common folder): the measurement report (aligned points, error maps, alignment),
+the compensated tool path (CL file) and robot program (joint CSV, KRL, RAPID,
+reachability report), and ``compensation.json``, written last: the input's completion
+record. Inputs run in parallel worker processes; a failing input is reported with its
+reason and does not stop the others. An input whose output folder holds a
+``compensation.json`` made from the same bytes of the input, part and cell files is
+skipped unless ``force``, so a rerun after an interrupt finishes the rest. Inputs are
+only read; every output is written atomically. SIGINT / SIGTERM stop every worker at
+once and write the summary of the inputs finished so far (:class:`BatchInterrupted`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import glob
 import hashlib
 import io
 import json
 import os
+import time
 import warnings
-from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["SUMMARY_COLUMNS", "BatchResult", "compensate_file", "expand_inputs", "run_batch"]
+from cam.outdir import safe_name
+from compensation.interrupts import (
+    Interrupted,
+    init_worker,
+    interruptible,
+    run_in_worker,
+    stop_processes,
+)
+
+__all__ = [
+    "INTERRUPTED",
+    "SUMMARY_COLUMNS",
+    "BatchInterrupted",
+    "BatchResult",
+    "compensate_file",
+    "expand_inputs",
+    "folder_names",
+    "run_batch",
+]
 
 SUMMARY_COLUMNS = (
     "input",
@@ -40,12 +64,18 @@ SUMMARY_COLUMNS = (
     "moran_z",
 )
 _SUFFIXES = (".csv", ".txt", ".ply", ".pcd", ".xyz")
+INTERRUPTED = "interrupted"
+"""The status of an input that had not finished when the batch was interrupted."""
+_SEP = "__"  # joins the folders of an input's relative path in its output folder's name
+_RESERVED = {"summary.csv"}  # beside the input folders in the output folder
 
 
 def expand_inputs(items: Iterable[str | Path]) -> list[Path]:
-    """Files, folders (their point files, sorted) and glob patterns -> unique paths in the
-    order given. ValueError for an item that names nothing."""
+    """Files, folders (their point files, sorted) and glob patterns -> unique paths (one
+    per file, however it is spelled) in the order given. ValueError for an item that
+    names nothing."""
     out: list[Path] = []
+    seen: set[str] = set()
     for item in items:
         p = Path(item)
         if p.is_dir():
@@ -56,8 +86,41 @@ def expand_inputs(items: Iterable[str | Path]) -> list[Path]:
             found = [Path(x) for x in sorted(glob.glob(str(item)))]
         if not found:
             raise ValueError(f"{item}: no such file, folder or matching files")
-        out += [f for f in found if f not in out]
+        for f in found:
+            key = os.path.realpath(f)
+            if key not in seen:
+                seen.add(key)
+                out.append(f)
     return out
+
+
+def folder_names(files: Sequence[str | Path]) -> list[str]:
+    """One output folder name per input file, the same for the same inputs: its path
+    relative to the inputs' common folder without the suffix, each part made safe
+    (:func:`cam.outdir.safe_name`) and joined by ``__`` (``cut1/run/points.csv`` ->
+    ``cut1__run__points``; inputs in one folder keep their stem). Names that would still
+    coincide (``a.csv`` and ``a.ply``) get ``-`` and 8 hex digits of the SHA-256 of the
+    relative path."""
+    paths = [Path(os.path.abspath(f)) for f in files]
+    if not paths:
+        return []
+    root = Path(os.path.commonpath([p.parent for p in paths]))
+    rels = [p.relative_to(root) for p in paths]
+    names = [_SEP.join(safe_name(x) for x in (*r.parent.parts, r.stem)) for r in rels]
+    count = Counter(names)
+    names = [
+        f"{n}-{hashlib.sha256(r.as_posix().encode()).hexdigest()[:8]}"
+        if count[n] > 1 or n in _RESERVED
+        else n
+        for n, r in zip(names, rels, strict=True)
+    ]
+    # A tagged name may meet an input's own name: the later ones get their index too.
+    taken: set[str] = set()
+    for i, n in enumerate(names):
+        if n in taken:
+            names[i] = n = f"{n}-{i}"
+        taken.add(n)
+    return names
 
 
 def _digest(*paths: Path) -> str:
@@ -67,12 +130,20 @@ def _digest(*paths: Path) -> str:
     return h.hexdigest()
 
 
-def _folder_name(path: Path, taken: set[str]) -> str:
-    name = path.stem
-    if name in taken:  # same stem in two folders: keep them apart
-        name = f"{path.parent.name}_{path.stem}"
-    taken.add(name)
-    return name
+def _finished_row(points_file: Path, part_file: Path, cell_file: Path, out_dir: Path):
+    """The summary row of the completion record ``out_dir/compensation.json`` if it was
+    made from the same bytes of the input, part and cell files, else None."""
+    stamp = out_dir / "compensation.json"
+    if not stamp.exists():
+        return None
+    try:
+        old = json.loads(stamp.read_text())
+        digest = _digest(points_file, part_file, cell_file)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(old, dict) or old.get("inputs_sha256") != digest:
+        return None
+    return old.get("row") if isinstance(old.get("row"), dict) else None
 
 
 def compensate_file(
@@ -93,18 +164,14 @@ def compensate_file(
     row = dict.fromkeys(SUMMARY_COLUMNS, "")
     row.update(input=str(points_file), output=str(out_dir))
     stamp = out_dir / "compensation.json"
+    old = None if force else _finished_row(points_file, part_file, cell_file, out_dir)
+    if old is not None:
+        return {**old, "status": "up to date"}
     digest = _digest(points_file, part_file, cell_file)
-    if not force and stamp.exists():
-        try:
-            old = json.loads(stamp.read_text())
-        except (OSError, ValueError):
-            old = {}
-        if old.get("inputs_sha256") == digest:
-            return {**old["row"], "status": "up to date"}
     try:
         part = load_part(part_file)
         cell = load_cell(cell_file)
-        points = load_points(points_file)
+        points = load_points(points_file, datums=[d.name for d in part.datums])
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             m = measure(part, points, max_patches=COMPENSATION_PATCHES)
@@ -168,6 +235,12 @@ def _work(args):
     return compensate_file(*args)
 
 
+def _work_in_worker(args, rule):
+    """A task in a worker process, under the parent's output-folder rule if it had one."""
+    with rule if rule is not None else contextlib.nullcontext():
+        return run_in_worker(_work, args)
+
+
 @dataclass(frozen=True)
 class BatchResult:
     """One summary row per input, in input order, and the summary CSV written."""
@@ -180,6 +253,22 @@ class BatchResult:
         return sum(r["status"] == "failed" for r in self.rows)
 
 
+class BatchInterrupted(Interrupted):
+    """SIGINT / SIGTERM during :func:`run_batch`, after its workers were stopped and the
+    summary was written: ``result`` (the unfinished inputs' status :data:`INTERRUPTED`),
+    ``done`` and ``total`` inputs; ``str()`` is the line the CLI prints."""
+
+    def __init__(self, signum: int, result: BatchResult):
+        self.result = result
+        self.total = len(result.rows)
+        self.done = sum(r["status"] != INTERRUPTED for r in result.rows)
+        super().__init__(
+            signum,
+            f"interrupted after {self.done} of {self.total} inputs; run the same command "
+            "again to finish the rest",
+        )
+
+
 def run_batch(
     inputs: Iterable[str | Path],
     part_file: str | Path,
@@ -190,38 +279,92 @@ def run_batch(
     force: bool = False,
     progress: Callable[[dict], None] | None = None,
 ) -> BatchResult:
-    """Compensate every input (files, folders, globs) into ``out_dir/<name>/`` with
-    ``jobs`` worker processes, then write ``out_dir/summary.csv``. ``progress`` gets each
-    finished row. The same function the CLI calls."""
-    from cam import atomic
+    """Compensate every input (files, folders, globs) into ``out_dir/<name>/``
+    (:func:`folder_names`) with ``jobs`` worker processes, then write
+    ``out_dir/summary.csv``, one row per input in input order. ``progress`` gets each
+    finished row. The same function the CLI calls.
+
+    Inside an output-folder guard (:class:`cam.outdir.OutputFolder`) the inputs are
+    protected and the workers obey its rule. SIGINT / SIGTERM (main thread): the workers
+    are stopped at once, the summary lists the inputs finished so far (those whose
+    completion record was written count) and the others as :data:`INTERRUPTED`, and
+    :class:`BatchInterrupted` is raised; a rerun skips what was finished."""
+    from cam import outdir
 
     files = expand_inputs(inputs)
+    outdir.protect(*files)
     out = Path(out_dir)
-    taken: set[str] = set()
     tasks = [
-        (f, Path(part_file), Path(cell_file), out / _folder_name(f, taken), force) for f in files
+        (f, Path(part_file), Path(cell_file), out / name, force)
+        for f, name in zip(files, folder_names(files), strict=True)
     ]
-    rows: list[dict] = []
-    if jobs <= 1 or len(tasks) <= 1:
-        for t in tasks:
-            rows.append(_work(t))
-            if progress:
-                progress(rows[-1])
-    else:
-        import multiprocessing
+    rows: list[dict | None] = [None] * len(tasks)
+    started = time.time_ns()
 
-        workers = min(jobs, len(tasks), os.cpu_count() or 1)
-        # Fresh interpreters: forking a process that holds BLAS and Pinocchio threads can
-        # hang; spawn costs an import per worker instead.
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            for row in pool.map(_work, tasks):
-                rows.append(row)
-                if progress:
-                    progress(row)
+    def finished(i: int, row: dict) -> None:
+        rows[i] = row
+        if progress:
+            progress(row)
+
+    with interruptible():
+        try:
+            if jobs <= 1 or len(tasks) <= 1:
+                for i, t in enumerate(tasks):
+                    finished(i, _work(t))
+            else:
+                _run_pool(tasks, min(jobs, len(tasks), os.cpu_count() or 1), finished)
+        except Interrupted as exc:
+            for i, t in enumerate(tasks):  # a record written just before the stop counts
+                if rows[i] is None:
+                    done = _finished_row(*t[:4])
+                    if done and (t[3] / "compensation.json").stat().st_mtime_ns < started:
+                        done = {**done, "status": "up to date"}  # not reached this time
+                    rows[i] = done or {
+                        **dict.fromkeys(SUMMARY_COLUMNS, ""),
+                        "input": str(t[0]),
+                        "status": INTERRUPTED,
+                        "output": str(t[3]),
+                    }
+            raise BatchInterrupted(exc.signum, _write_summary(out, rows)) from None
+    return _write_summary(out, rows)
+
+
+def _run_pool(tasks: list, workers: int, finished: Callable[[int, dict], None]) -> None:
+    """``tasks`` in ``workers`` processes, ``finished(index, row)`` as each ends; on any
+    exception (an interrupt) the workers are stopped before it propagates."""
+    import multiprocessing
+
+    from cam import outdir
+
+    # Fresh interpreters: forking a process that holds BLAS and Pinocchio threads can
+    # hang; spawn costs an import per worker instead.
+    ctx = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=init_worker, initargs=(os.getpid(),)
+    )
+    rule = outdir.active()
+    futures: dict = {}
+    try:
+        futures = {pool.submit(_work_in_worker, t, rule): i for i, t in enumerate(tasks)}
+        for fut in as_completed(futures):
+            finished(futures[fut], fut.result())
+    except BaseException:
+        # The pool's own shutdown waits for running tasks: stop the workers first (the
+        # executor's process table; Python 3.14 has terminate_workers() for it).
+        stop_processes(list((getattr(pool, "_processes", None) or {}).values()))
+        for fut, i in futures.items():  # results that arrived meanwhile
+            if fut.done() and not fut.cancelled() and fut.exception() is None:
+                finished(i, fut.result())
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _write_summary(out: Path, rows: Sequence[dict]) -> BatchResult:
+    from cam import atomic
+
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=SUMMARY_COLUMNS, lineterminator="\n")
     w.writeheader()
     w.writerows(rows)
-    summary = atomic.write_text(out / "summary.csv", buf.getvalue())
-    return BatchResult(tuple(rows), summary)
+    return BatchResult(tuple(rows), atomic.write_text(out / "summary.csv", buf.getvalue()))

@@ -46,6 +46,7 @@ from importlib.metadata import entry_points
 from pathlib import Path
 
 from cam.errors import InputFileError, check_header, line_of_key, read_toml
+from cam.paths import resolve_file_path
 from compensation.effects import EFFECTS, Effect
 
 __all__ = [
@@ -55,10 +56,12 @@ __all__ = [
     "NON_REPEATABLE",
     "Model",
     "ModelEffect",
+    "PluginError",
     "build_effects",
     "effect_registry",
     "load_model",
     "load_plugin_file",
+    "plugin_error",
 ]
 
 MODEL_SCHEMA = "robomill-model"
@@ -142,16 +145,41 @@ class Model:
         return "\n".join(lines) + "\n"
 
 
+# Plugin files imported by this process: module file (resolved) -> the path as named.
+_PLUGIN_FILES: dict[str, str] = {}
+
+
+class PluginError(ValueError):
+    """A plugin file or an entry point that cannot be used: one line naming it."""
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
 def load_plugin_file(path: Path) -> tuple[type, ...]:
     """The Effect subclasses defined in the Python file ``path`` (imported as a module of
-    its own name); ImportError/SyntaxError propagate to the caller."""
+    its own name). A plugin is Python code that runs with the user's rights, like any
+    script. PluginError (one line naming the file, the exception and its line) for a file
+    that is missing, does not import or raises while it is imported."""
+    path = Path(path)
     name = f"robomill_plugin_{path.stem}_{abs(hash(str(path.resolve())))}"
     spec = importlib.util.spec_from_file_location(name, path)
     if spec is None or spec.loader is None:
-        raise ImportError(f"cannot import {path}")
+        raise PluginError(f"{path}: cannot import (not a Python file)")
+    if not path.is_file():
+        raise PluginError(f"{path}: cannot import (file not found)")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
-    spec.loader.exec_module(module)
+    _PLUGIN_FILES[str(path.resolve())] = str(path)
+    try:
+        spec.loader.exec_module(module)
+    except (Exception, SystemExit) as exc:  # the plugin's own code: any failure is its
+        del sys.modules[name]
+        line = _plugin_line(exc)
+        at = f" (line {line})" if line else ""
+        raise PluginError(f"{path}: importing it raised {_one_line(exc)}{at}") from None
     return tuple(
         obj
         for obj in vars(module).values()
@@ -162,20 +190,80 @@ def load_plugin_file(path: Path) -> tuple[type, ...]:
     )
 
 
+def _plugin_frames(exc: BaseException):
+    """(plugin path as named, function name (``Class.method``), line, the exception) of
+    the innermost traceback frame of ``exc``, or of the exceptions it was raised from
+    (``__cause__``/``__context__``), that lies in a plugin file; None when none does, or
+    when a PluginError (already one line) comes first."""
+    import traceback
+
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, PluginError):  # already said in one line
+            return None
+        seen.add(id(exc))
+        hits = [
+            (frame.f_code, line)
+            for frame, line in traceback.walk_tb(exc.__traceback__)
+            if str(Path(frame.f_code.co_filename).resolve()) in _PLUGIN_FILES
+        ]
+        if hits:
+            code, line = hits[-1]
+            file = _PLUGIN_FILES[str(Path(code.co_filename).resolve())]
+            return file, getattr(code, "co_qualname", code.co_name), line, exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def _plugin_line(exc: BaseException) -> int | None:
+    hit = _plugin_frames(exc)
+    if hit is not None:
+        return hit[2]
+    if isinstance(exc, SyntaxError):
+        return exc.lineno
+    return None
+
+
+def plugin_error(exc: BaseException) -> str | None:
+    """One line for an exception raised inside a plugin file's code (``exc`` itself or an
+    exception it was raised from): the file, the function or method (``Class.method``),
+    its line and the exception; None when no plugin code is in its traceback. The CLI
+    prints it instead of a traceback."""
+    hit = _plugin_frames(exc)
+    if hit is None:
+        return None
+    file, name, line, inner = hit
+    return f"plugin {file}: {name} raised {_one_line(inner)} (line {line})"
+
+
 def effect_registry(plugins: tuple[type, ...] = ()) -> tuple[type, ...]:
     """The library's effects, those of installed entry points (group ``robomill.effects``)
-    and ``plugins``; a later class of the same name replaces an earlier one."""
-    found = list(EFFECTS)
+    and ``plugins``. PluginError when an entry point does not load or is not an Effect
+    subclass, or when a user effect has the name of a library effect or of another user
+    effect: a plugin may not replace an effect silently, so it is refused (rename it)."""
+    found = [(cls, "the library") for cls in EFFECTS]
     for ep in entry_points(group=ENTRY_POINT_GROUP):
-        obj = ep.load()
-        found += [c for c in (obj if isinstance(obj, (list, tuple)) else [obj])]
-    found += list(plugins)
-    by_name: dict[str, type] = {}
-    for cls in found:
+        origin = f"entry point {ep.name} = {ep.value} (group {ENTRY_POINT_GROUP})"
+        try:
+            obj = ep.load()
+        except (Exception, SystemExit) as exc:
+            raise PluginError(f"{origin}: importing it raised {_one_line(exc)}") from None
+        found += [(c, origin) for c in (obj if isinstance(obj, (list, tuple)) else [obj])]
+    for cls in plugins:
+        file = _PLUGIN_FILES.get(str(Path(inspect.getfile(cls)).resolve()), "a plugin file")
+        found.append((cls, file))
+    by_name: dict[str, tuple[type, str]] = {}
+    for cls, origin in found:
         if not (inspect.isclass(cls) and issubclass(cls, Effect)):
-            raise TypeError(f"{cls!r} is not an Effect subclass")
-        by_name[cls.__name__] = cls
-    return tuple(by_name.values())
+            raise PluginError(f"{origin}: {cls!r} is not an Effect subclass")
+        name = cls.__name__
+        if name in by_name and by_name[name][0] is not cls:
+            raise PluginError(
+                f"{origin}: class {name} has the name of an effect of {by_name[name][1]}; a "
+                "user effect may not replace another: rename it"
+            )
+        by_name[name] = (cls, origin)
+    return tuple(cls for cls, _ in by_name.values())
 
 
 def _entry(
@@ -287,27 +375,48 @@ def load_model(path: str | Path) -> Model:
         {"format", "version", "name", "description", "effect", "plugins"},
     )
     plugins: list[type] = []
-    paths = data.get("plugins", {}).get("paths", [])
+    table = data.get("plugins", {})
+    if not isinstance(table, dict):
+        raise InputFileError(
+            path,
+            "plugins",
+            'needs a table: [plugins] with paths = ["my_effects.py", ...]',
+            line_of_key(text, "", "plugins") or line_of_key(text, "plugins", None),
+        )
+    for key in table:
+        if key != "paths":
+            raise InputFileError(
+                path,
+                f"plugins.{key}",
+                "unknown key (allowed: paths)",
+                line_of_key(text, "plugins", key),
+            )
+    paths = table.get("paths", [])
+    line = line_of_key(text, "plugins", "paths")
     if not isinstance(paths, list) or not all(isinstance(p, str) for p in paths):
         raise InputFileError(
             path,
             "plugins.paths",
-            "needs a list of file names",
-            line_of_key(text, "plugins", "paths"),
+            "needs a list of file names (strings, relative to this file)",
+            line,
         )
     for p in paths:
-        file = (path.parent / p).resolve()
         try:
-            plugins += load_plugin_file(file)
-        except (OSError, ImportError, SyntaxError) as exc:
-            raise InputFileError(
-                path,
-                "plugins.paths",
-                f"{p}: cannot import ({exc})",
-                line_of_key(text, "plugins", "paths"),
-            ) from None
-    registry = effect_registry(tuple(plugins))
+            plugins += load_plugin_file(resolve_file_path(path, p, "plugins.paths", line))
+        except PluginError as exc:
+            raise InputFileError(path, "plugins.paths", str(exc), line) from None
+    try:
+        registry = effect_registry(tuple(plugins))
+    except PluginError as exc:
+        raise InputFileError(path, "plugins.paths" if paths else "", str(exc), line) from None
     tables = data.get("effect", [])
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise InputFileError(
+            path,
+            "effect",
+            f"effects must be written as [[effect]] tables (with type = ...), got {tables!r:.60}",
+            line_of_key(text, "", "effect") or line_of_key(text, "effect", None),
+        )
     parsed = [_entry(path, text, i, t, registry) for i, t in enumerate(tables)]
     entries = tuple(e for e in parsed if isinstance(e, ModelEffect))
     noise = [e for e in parsed if not isinstance(e, ModelEffect)]

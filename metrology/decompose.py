@@ -35,9 +35,19 @@ never takes more than half the points' worth of coefficients ((m + 4)(n + 4) <= 
 that the residuals keep as many degrees of freedom. Stops: "converged" (the test passes),
 "negative_autocorrelation" (the two-sided test rejects with Z <= -z_crit: residuals that
 alternate in sign are not a smooth field a finer net could absorb, and refining would only
-fit noise; ``alternative="greater"`` tests the positive side only), "max_patches" (the next
-field would have more than ``max_patches`` = (m + 1)(n + 1) patches), "data_limit" (no
-direction can grow).
+fit noise; ``alternative="greater"`` tests the positive side only), "resolved" (the test
+rejects, but Moran's I - E[I], about the share of the residual variance that neighbours
+share, is below ``min_moran`` = 0.05: the structure is detectable but small, and a finer
+field would chase it down to the scale of the neighbours), "max_patches" (the next field
+would have more than ``max_patches`` = (m + 1)(n + 1) patches), "data_limit" (no direction
+can grow). "resolved" is what bounds the field on a dense scan of a real cut: Z grows with
+sqrt(N) at a fixed I, so at 1e5 points 4 um of fine structure under 16 um of noise
+rejects (Z 21 to 3.5) from one patch to 33 x 33, each refinement removing under 1 % of the
+variance (docs/methods/decomposition.md). A significant rejection at the paper's 175 points
+needs I above about 0.12, so there the rule never acts.
+
+Memory: about ``BYTES_PER_POINT`` a point plus the (p, p) products of p coefficients,
+checked with :func:`cam.limits.check_size` before every fit.
 
 Least squares uses the orthonormal factor of the design (:func:`metrology.moran.design_factor`);
 when the tensor-product design is rank deficient although both directions are not (scattered
@@ -59,6 +69,7 @@ import scipy.sparse as sp
 
 from cam.arrays import set_readonly
 from cam.bspline import basis_matrix, check_tensor_knots, knot_domain, rowwise_kron
+from cam.limits import check_size
 from metrology.moran import (
     RCOND,
     MoranResult,
@@ -70,11 +81,14 @@ from metrology.moran import (
 )
 
 __all__ = [
+    "BYTES_PER_POINT",
     "DEGREE",
+    "MIN_MORAN",
     "Z_CRIT",
     "Decomposition",
     "DecompositionStep",
     "ErrorField",
+    "check_memory",
     "decompose",
     "field_design",
     "refit",
@@ -84,6 +98,11 @@ __all__ = [
 DEGREE = 3  # bicubic
 Z_CRIT = 2.33  # the paper's |Z| threshold (one-sided normal quantile at alpha = 0.01)
 _ORDER = DEGREE + 1
+MIN_MORAN = 0.05  # least I - E[I] of the residuals worth refining for
+# Per point during a fit: the csr design (16 entries), its blocks times the weights, the
+# residuals and the reordered copies (1.7 GB peak RSS for the 32-neighbour weights and five
+# fits of a 1e6-point cut, rounded up).
+BYTES_PER_POINT = 2048
 
 
 def uniform_knots(
@@ -186,9 +205,10 @@ class Decomposition:
     systematic : (N,) the field at the points, mm; random : (N,) errors minus systematic,
     zero mean, mm; interior_knots : (m, n) of the field; bias : the residual mean moved into
     the field, mm; sigma : sqrt(sum random^2 / (N - rank)), mm; history : every fit, first
-    (m = n = 0) to last; test : "residual" or "randomisation", the one that decided;
-    z_crit, alternative : its threshold and side; growth : the refinement rule; status :
-    "converged", "negative_autocorrelation", "max_patches" or "data_limit"; message : why;
+    (m = n = 0, or the ``start`` of :func:`decompose`) to last; test : "residual" or
+    "randomisation", the one that decided; z_crit, alternative : its threshold and side;
+    growth : the refinement rule; status : "converged", "negative_autocorrelation",
+    "resolved", "max_patches" or "data_limit"; message : why;
     leverage : (N,) the final fit's hat diagonal (near 1 where a point alone sets the field,
     e.g. one point in an end span).
     """
@@ -258,8 +278,19 @@ def _params(u, v, domain) -> tuple[np.ndarray, np.ndarray]:
     return u.ravel(), v.ravel()
 
 
+_RANK_SAMPLE = 4096
+
+
 def _full_rank_1d(x: np.ndarray, knots: np.ndarray) -> bool:
-    """Whether the cubic basis on ``knots`` has full column rank at the parameters x : (N,)."""
+    """Whether the cubic basis on ``knots`` has full column rank at the parameters x : (N,).
+
+    On many points a strided sample decides first: rows only add to B^T B, and its largest
+    eigenvalue is at most its trace, at most N (a basis row sums to 1), so a sample whose
+    smallest eigenvalue exceeds RCOND N passes the test on all points too."""
+    if x.size > 2 * _RANK_SAMPLE:
+        B = basis_matrix(x[:: x.size // _RANK_SAMPLE], knots, DEGREE)
+        if np.linalg.eigvalsh((B.T @ B).toarray())[0] > RCOND * x.size:
+            return True
     B = basis_matrix(x, knots, DEGREE)
     lam = np.linalg.eigvalsh((B.T @ B).toarray())
     return bool(lam[0] > RCOND * lam[-1])
@@ -335,7 +366,7 @@ def _message(status: str, step: DecompositionStep, z: float, z_crit: float, why:
             f"residuals negatively autocorrelated (Z = {z:.3f} <= -{z_crit:g}) with {where}; "
             "a finer field cannot remove that, so none was fitted"
         )
-    elif status == "max_patches":
+    elif status in ("max_patches", "resolved"):
         text = f"residuals still autocorrelated (|Z| = {abs(z):.3f}) with {where}; {why}"
     else:
         text = (
@@ -363,6 +394,14 @@ def _check_options(test, alternative, growth, z_crit, max_patches) -> None:
         raise ValueError(f"max_patches must be at least 1, got {max_patches}")
 
 
+def check_memory(n_points: int, p: int = _ORDER**2) -> None:
+    """Refuse (ResourceLimitError) a fit of ``p`` coefficients to ``n_points`` points that
+    would need more than the memory limit: the points' arrays and six (p, p) products."""
+    check_size(
+        n_points * BYTES_PER_POINT + 6 * 8 * p * p, f"a {p}-coefficient field on {n_points} points"
+    )
+
+
 def refit(
     u: np.ndarray, v: np.ndarray, e: np.ndarray, field: ErrorField
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -387,6 +426,8 @@ def decompose(
     alternative: Literal["two-sided", "greater"] = "two-sided",
     growth: Literal["both", "alternate"] = "both",
     max_patches: int = 256,
+    min_moran: float = MIN_MORAN,
+    start: tuple[int, int] = (0, 0),
 ) -> Decomposition:
     """Systematic bicubic B-spline field plus random residuals of surface errors.
 
@@ -400,8 +441,12 @@ def decompose(
     for the fitted coefficients, default; "randomisation", plain); z_crit, alternative :
     reject while |Z| >= z_crit ("two-sided", the paper's) or Z >= z_crit ("greater": only
     positive autocorrelation, the kind a finer field can absorb); growth : "both" or
-    "alternate" (module docstring); max_patches : cap on (m + 1)(n + 1).
-    Needs N >= 32 (16 coefficients and as many residual degrees of freedom).
+    "alternate" (module docstring); max_patches : cap on (m + 1)(n + 1); min_moran : refine
+    only while the residuals' I - E[I] is at least this (else "resolved"; 0 turns it off);
+    start : (m, n) interior knots of the first fit (default one patch; a split redone on
+    fewer points starts from the knots the last one ended with, its history from there).
+    Needs N >= 32 (16 coefficients and as many residual degrees of freedom). Raises
+    :class:`cam.limits.ResourceLimitError` before a fit larger than the memory limit.
     """
     e = np.asarray(e, dtype=float)
     N = e.shape[0] if e.ndim == 1 else -1
@@ -416,6 +461,11 @@ def decompose(
     if N < 2 * _ORDER**2:
         raise ValueError(f"the decomposition needs at least {2 * _ORDER**2} points, got {N}")
     _check_options(test, alternative, growth, z_crit, max_patches)
+    if not 0 <= min_moran < 1:
+        raise ValueError(f"min_moran must lie in [0, 1), got {min_moran}")
+    if len(start) != 2 or any(int(k) != k or k < 0 for k in start):
+        raise ValueError(f"start must be two whole numbers >= 0 of interior knots, got {start}")
+    check_memory(N, _ORDER**2)  # before the weights: they are most of it
     if weights is None:
         weights = inverse_distance_weights(np.column_stack([u, v]) if coords is None else coords)
     if weights.n != N:
@@ -430,18 +480,25 @@ def decompose(
     def knots(m: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         return uniform_knots(m, u0, u1, span_u), uniform_knots(n, v0, v1, span_v)
 
-    m = n = 0
+    m, n = int(start[0]), int(start[1])
     frozen: dict[str, str | None] = {"u": None, "v": None}
     history: list[DecompositionStep] = []
     while True:
+        check_memory(N, (m + _ORDER) * (n + _ORDER))
         step, field, r, factor = _fit(u, v, e, *knots(m, n), weights, test, z_crit, alternative)
         history.append(step)
-        z = (step.corrected if test == "residual" else step.plain).z
+        decide = step.corrected if test == "residual" else step.plain
+        z = decide.z
         if not step.rejected:
             status, why = "converged", ""
             break
         if z < 0:
             status, why = "negative_autocorrelation", ""
+            break
+        share = decide.statistic - decide.expected
+        if share < min_moran:
+            status = "resolved"
+            why = f"Moran's I - E[I] = {share:.3f} < min_moran = {min_moran:g}: real but small"
             break
         nxt, status, why = _next_field(
             u, v, m, n, knots, frozen, len(history) - 1, growth, max_patches

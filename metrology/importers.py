@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import gc
 import io
 import math
 import os
@@ -52,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from cam.errors import InputFileError
-from metrology.points import POINTS_HEADER, PointSet
+from metrology.points import COORDINATE_LIMIT_MM, POINTS_HEADER, PointSet
 
 __all__ = [
     "COLUMN_KEYS",
@@ -161,6 +162,7 @@ def load_points(
         points, lines, header_line = _read_table(
             path, columns, unit, delimiter, probe_radius, decimal, datums
         )
+    _check_range(path, points, lines)
     _check_counts(path, points, lines, header_line, datums, min_surface, min_datum)
     return points
 
@@ -433,9 +435,61 @@ def _number(cell: str, decimal: str) -> float:
     return float(cell.replace(",", ".") if decimal == "," else cell)
 
 
+def _parse_columns(rows, delim, header, cols, decimal, datums):
+    """What :func:`_parse_rows` returns, column by column (a 1e6-row file in seconds, not a
+    minute), or None when any row needs the row loop: quotes, a wrong count, a bad or
+    non-finite number, an empty or repeated label, an unknown feature."""
+    if any('"' in s for _, s in rows):
+        return None
+    split = [s.split(delim) for _, s in rows]
+    if any(len(c) != len(header) for c in split):
+        return None
+    columns = list(zip(*split, strict=True)) if split else [()] * len(header)
+
+    def numbers(col, empty_nan=False):
+        # numpy's str -> float cast parses as float() does (whitespace, "1_0", "inf").
+        cells = np.array(col, dtype=str)
+        if decimal == ",":
+            cells = np.char.replace(cells, ",", ".")
+        if empty_nan:
+            cells = np.char.strip(cells)
+            cells[cells == ""] = "nan"
+        return cells.astype(float)
+
+    try:
+        xyz = np.column_stack([numbers(columns[cols[k]]) for k in "xyz"]).reshape(-1, 3)
+        t = numbers(columns[cols["t"]], True) if "t" in cols else np.full(len(rows), math.nan)
+    except ValueError:
+        return None
+    if not np.isfinite(xyz).all() or np.isinf(t).any():
+        return None
+    if "label" in cols:
+        labels = [c.strip() for c in columns[cols["label"]]]
+        if "" in labels or len(set(labels)) != len(labels):
+            return None
+    else:
+        labels = [f"P{i:06d}" for i in range(1, len(rows) + 1)]
+    if "feature" in cols:
+        features = [c.strip() or FEATURE_SURFACE for c in columns[cols["feature"]]]
+    else:
+        features = [FEATURE_SURFACE] * len(rows)
+    if any(check_feature(f, datums) for f in set(features)):
+        return None
+    return labels, features, xyz, t, [no for no, _ in rows]
+
+
 def _parse_rows(path, rows, delim, header, cols, decimal, datums):
     """Labels, features, xyz, t and line numbers of the data rows; InputFileError at the
     first bad row."""
+    gc_was_on = gc.isenabled()
+    gc.disable()  # millions of row lists, none cyclic: the collector's passes cost 5x the parse
+    try:
+        fast = _parse_columns(rows, delim, header, cols, decimal, datums)
+    finally:
+        if gc_was_on:
+            gc.enable()
+    if fast is not None:
+        return fast
     n_cols = len(header)
     ix, iy, iz = cols["x"], cols["y"], cols["z"]
     il, ifeat, it = cols.get("label"), cols.get("feature"), cols.get("t")
@@ -656,7 +710,25 @@ def _read_dense(path: Path, fmt: str, unit: str | None, probe_radius: float | No
     )
 
 
-# --- counts ------------------------------------------------------------------------------
+# --- range and counts --------------------------------------------------------------------
+
+
+def _check_range(path, points, lines) -> None:
+    """Every coordinate (mm, after the unit conversion) within +-COORDINATE_LIMIT_MM."""
+    far = np.abs(points.xyz).max(axis=1, initial=0.0) > COORDINATE_LIMIT_MM
+    if far.any():
+        k = int(np.flatnonzero(far)[0])
+        axis = int(np.argmax(np.abs(points.xyz[k])))
+        value = points.xyz[k, axis]
+        line = int(lines[k]) if k < lines.size else None
+        where = "" if line else f" (point {k + 1} of {len(far)})"
+        raise InputFileError(
+            path,
+            "xyz"[axis],
+            f"coordinate {value:g} mm{where} is beyond {COORDINATE_LIMIT_MM:g} mm (farther "
+            f"than any tracker measures); {int(far.sum())} such point(s)",
+            line,
+        )
 
 
 def _check_counts(path, points, lines, header_line, datums, min_surface, min_datum) -> None:

@@ -165,6 +165,27 @@ class SpatialWeights:
             out.__dict__[name] = getattr(self, name)
         return out
 
+    def restricted(self, keep: np.ndarray) -> SpatialWeights | None:
+        """The weights among the points where ``keep`` (n,) bool holds, each row divided
+        by its new sum, in the same locality order; None when a kept point would be left
+        without a neighbour (rebuild from the coordinates then). For exact weights this
+        is the exact weights of the subset; for k nearest neighbours a point that loses a
+        neighbour keeps fewer than k (the moments are of the weights used, so the test
+        stays calibrated)."""
+        keep = np.asarray(keep, bool)
+        if keep.shape != (self.n,):
+            raise ValueError(f"keep must have shape ({self.n},), got {keep.shape}")
+        rows = keep[self.order]  # the kept rows, in the locality order
+        L = self.local[rows][:, rows].tocsr()
+        sums = L.sum(axis=1)
+        if not np.all(sums > 0):
+            return None
+        L = _int32(sp.csr_array(sp.diags_array(1.0 / sums) @ L))
+        L.sort_indices()
+        new = np.cumsum(keep) - 1  # a kept point's index among the kept
+        k = min(self.neighbours, L.shape[0] - 1)
+        return SpatialWeights(L, new[self.order[rows]], self.exponent, k, self.exact)
+
 
 def _int32(A: sp.csr_array) -> sp.csr_array:
     """The same csr matrix with 32-bit indices where they fit (faster sparse products)."""

@@ -26,9 +26,13 @@ import numpy as np
 from cam import atomic
 from cam.errors import InputFileError
 
-__all__ = ["POINTS_HEADER", "PointSet", "read_points", "write_points"]
+__all__ = ["COORDINATE_LIMIT_MM", "POINTS_HEADER", "PointSet", "read_points", "write_points"]
 
 POINTS_HEADER = "# robomill-points v1"
+# The largest |coordinate| a reader accepts, mm: 100 km, beyond a laser tracker's range (tens
+# of metres) even in a file of mm read as m (x1000), which the fit check then names as such;
+# far from where squared distances overflow.
+COORDINATE_LIMIT_MM = 1e8
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,11 +74,16 @@ def read_points(path: str | Path) -> PointSet:
     path = Path(path)
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        raise InputFileError(
+            path, "", f"not UTF-8 text (byte {exc.start}); export the file as UTF-8"
+        ) from None
     except OSError as exc:
         raise InputFileError(path, "", f"cannot read file ({exc})") from None
     if not lines or lines[0].strip() != POINTS_HEADER:
         raise InputFileError(path, "", f"first line must be '{POINTS_HEADER}'", 1)
     meta, labels, feats, xyz, ts, header = {}, [], [], [], [], None
+    seen: set[str] = set()  # a list's `in` made a 1e6-point file quadratic
     for no, line in enumerate(lines[1:], start=2):
         if line.startswith("#"):
             key, _, value = line[1:].partition(":")
@@ -97,8 +106,18 @@ def read_points(path: str | Path) -> PointSet:
             raise InputFileError(path, "", "coordinates must be numbers", no) from None
         if not np.all(np.isfinite(p)):
             raise InputFileError(path, "", "NaN or infinity in the coordinates", no)
-        if cells[0] in labels:
+        if max(map(abs, p)) > COORDINATE_LIMIT_MM:
+            axis = max(range(3), key=lambda i: abs(p[i]))
+            raise InputFileError(
+                path,
+                "xyz"[axis],
+                f"coordinate {p[axis]:g} mm is beyond {COORDINATE_LIMIT_MM:g} mm "
+                "(farther than any tracker measures)",
+                no,
+            )
+        if cells[0] in seen:
             raise InputFileError(path, "label", f"duplicate label {cells[0]!r}", no)
+        seen.add(cells[0])
         labels.append(cells[0])
         feats.append(cells[1])
         xyz.append(p)

@@ -27,8 +27,9 @@ from cam.distance import signed_distance
 from cam.errormap import draw_error_map, error_csv, error_mesh, png_bytes
 from cam.part import Part
 from metrology.align import AlignmentResult, align
-from metrology.decompose import Decomposition, decompose, refit
+from metrology.decompose import Decomposition, check_memory, decompose, refit
 from metrology.importers import FEATURE_SURFACE
+from metrology.moran import inverse_distance_weights
 from metrology.points import PointSet
 
 __all__ = ["ALIGNMENTS", "Measurement", "measure", "write_measure_report"]
@@ -110,7 +111,8 @@ def measure(
     over the foot points in the part frame, see ``Measurement.feet``). Points whose random
     residual exceeds ``reject`` robust sigmas (MAD) are gross outliers (a point the field
     cannot check is judged against its neighbours instead, :func:`_unchecked_outliers`):
-    they are dropped and the split redone until none is left (None keeps every point); the
+    they are dropped and the split redone until none is left (over the first weights
+    restricted to the points kept, from the last split's knots; None keeps every point); the
     fine alignment rejects at the same threshold unless told otherwise. ``max_patches``
     caps the systematic field. ``fine`` passes options to the fine alignment (lock, loss,
     reject, ...). Raises ValueError when too few surface points remain."""
@@ -126,14 +128,26 @@ def measure(
     fp = signed_distance(part.surface, centres)
     error = fp.distance - points.probe_radius
     valid = np.isfinite(error)
+    # The weights are built once; a later pass restricts them to the points kept and starts
+    # from the knots the last pass ended with (removing gross outliers raises the residuals'
+    # autocorrelation, so a coarser field would be rejected again): at 1e6 points the
+    # weights and the refinement from one patch were most of the time of every pass.
+    check_memory(int(valid.sum()))
+    built, weights, start = valid.copy(), None, (0, 0)
+    if valid.sum() >= 32:  # else decompose says there are too few
+        weights = inverse_distance_weights(fp.foot[valid])
     while True:
         dec = decompose(
-            fp.u[valid], fp.v[valid], error[valid], coords=fp.foot[valid], max_patches=max_patches
+            fp.u[valid],
+            fp.v[valid],
+            error[valid],
+            weights=weights,
+            max_patches=max_patches,
+            start=start,
         )
         if reject is None:
             break
-        # Reject on this field's knots until nothing is left to reject, then split again:
-        # a full split per pass took most of a 1e5-point measurement's time.
+        # Reject on this field's knots until nothing is left to reject, then split again.
         r, h, removed = dec.random, dec.leverage, False
         while True:
             sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
@@ -146,6 +160,11 @@ def measure(
             r, h = refit(fp.u[valid], fp.v[valid], error[valid], dec.field)
         if not removed:
             break
+        start = dec.interior_knots
+        weights = weights.restricted(valid[built])
+        if weights is None:  # a kept point lost every neighbour
+            weights = inverse_distance_weights(fp.foot[valid])
+        built = valid.copy()
     labels = tuple(points.labels[i] for i in idx)
     rejected = tuple(
         lab for lab, ok, e in zip(labels, valid, error, strict=True) if not ok and np.isfinite(e)
@@ -240,6 +259,25 @@ def _grid_field(part: Part, m: Measurement, n_u: int = 101, n_v: int = 21):
     return u, v, part.surface.evaluate(U.ravel(), V.ravel()), e
 
 
+# Most markers drawn on the deviation map's scatter.
+SCATTER_POINTS = 20_000
+
+
+def _evenly(index: np.ndarray, most: int) -> np.ndarray:
+    """At most ``most`` entries of ``index``, evenly spaced over it (all when it is short)."""
+    if index.size <= most:
+        return index
+    return index[np.linspace(0, index.size - 1, most).astype(int)]
+
+
+def _thinned(first: np.ndarray, most: int) -> np.ndarray:
+    """Sorted indices of at most ``most`` points of the bool mask ``first``'s length: the
+    points where ``first`` holds before the others, each group evenly spaced."""
+    a = _evenly(np.flatnonzero(first), most)
+    b = _evenly(np.flatnonzero(~first), most - a.size)
+    return np.sort(np.concatenate([a, b]))
+
+
 def _deviation_png(part: Part, m: Measurement, tolerance: float) -> bytes:
     import matplotlib
 
@@ -264,17 +302,22 @@ def _deviation_png(part: Part, m: Measurement, tolerance: float) -> bytes:
     lim = max(np.abs(e).max(), tolerance * 1000, 1e-3)
     gone = np.isin(np.array(m.labels), m.rejected)
     if gone.any():
-        a2.scatter(m.u[gone], m.v[gone], marker="x", c="k", s=40, label="gross outlier")
+        shown = _evenly(np.flatnonzero(gone), SCATTER_POINTS)
+        a2.scatter(m.u[shown], m.v[shown], marker="x", c="k", s=40, label="gross outlier")
         a2.legend(loc="upper right", fontsize=8)
+    outside = np.abs(e) > tolerance * 1000
+    # A dense scan is drawn thinned (every point outside the band first): a million
+    # markers take most of a report's time and show no more at this size.
+    keep = _thinned(outside, SCATTER_POINTS)
     sc = a2.scatter(
-        m.u[ok],
-        m.v[ok],
-        c=e,
+        m.u[ok][keep],
+        m.v[ok][keep],
+        c=e[keep],
         cmap="RdBu_r",
         vmin=-lim,
         vmax=lim,
         s=36,
-        edgecolors=np.where(np.abs(e) > tolerance * 1000, "k", "none"),
+        edgecolors=np.where(outside[keep], "k", "none"),
     )
     fig.colorbar(sc, ax=a2, label="measured error (um): + undercut, - gouge")
     cb = sc.colorbar
@@ -285,7 +328,10 @@ def _deviation_png(part: Part, m: Measurement, tolerance: float) -> bytes:
     a2.set_xlabel("u (along the path)")
     a2.set_ylabel("v (along the ruling)")
     out = int((np.abs(e) > tolerance * 1000).sum())
-    a2.set_title(f"Measured points ({out} of {e.size} outside +-{tolerance * 1000:.0f} um, ringed)")
+    drawn = "" if keep.size == e.size else f"; {keep.size} drawn"
+    a2.set_title(
+        f"Measured points ({out} of {e.size} outside +-{tolerance * 1000:.0f} um, ringed{drawn})"
+    )
     fig.tight_layout()
     return png_bytes(fig)
 

@@ -49,6 +49,20 @@ class Tracker:
     outlier_range: tuple[float, float] = (0.5, 5.0)
     dt: float = 2.0
 
+    def __post_init__(self) -> None:
+        # The world file's reader names the file and line; this guards other callers.
+        for name in ("mpe_const", "mpe_per_m", "probe_accuracy", "probe_radius"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"Tracker {name} must be a finite number >= 0 mm, got {v}")
+        if not 0 <= self.outlier_rate < 1:
+            raise ValueError(f"Tracker outlier_rate must lie in [0, 1), got {self.outlier_rate}")
+        lo, hi = self.outlier_range
+        if not (np.isfinite(hi) and 0 <= lo <= hi):
+            raise ValueError(f"Tracker outlier_range must be 0 <= lo <= hi mm, got {lo}, {hi}")
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"Tracker dt must be a finite number > 0 s, got {self.dt}")
+
     def sigma(self, distance: np.ndarray) -> np.ndarray:
         """Standard deviation per axis (mm) of a probed point at ``distance`` mm."""
         mpe = self.mpe_const + self.mpe_per_m * np.asarray(distance, float) / 1000.0

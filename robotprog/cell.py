@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from cam import se3
 from cam.errors import InputFileError, check_header, line_of_key, read_toml
+from cam.paths import resolve_file_path
 from robotprog.robot import Robot, load_robot
 
 __all__ = ["CELL_SCHEMA", "Cell", "load_cell", "read_pose", "tool_poses"]
@@ -152,13 +153,15 @@ def load_cell(path: str | Path) -> Cell:
     robot_file = data.get("robot")
     if not isinstance(robot_file, str):
         raise InputFileError(path, "robot", "needs the robot file (relative to this file)")
-    robot = load_robot((path.parent / robot_file).resolve())
+    robot = load_robot(resolve_file_path(path, robot_file, "robot", line_of_key(text, "", "robot")))
     cycle = data.get("controller_cycle_s", 0.004)
-    if isinstance(cycle, bool) or not isinstance(cycle, (int, float)) or not 0 < cycle < 1:
+    # Controllers interpolate at 0.4 to 12 ms; a cycle below 0.1 ms asks for millions of
+    # samples a second (the program's size is checked again against the memory limit).
+    if isinstance(cycle, bool) or not isinstance(cycle, (int, float)) or not 1e-4 <= cycle < 1:
         raise InputFileError(
             path,
             "controller_cycle_s",
-            "must be a number of seconds in (0, 1)",
+            f"needs a finite number in [0.0001, 1) s, got {cycle!r}",
             line_of_key(text, "", "controller_cycle_s"),
         )
     return Cell(

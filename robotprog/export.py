@@ -222,8 +222,10 @@ def read_rapid(path: str | Path) -> JointFile:
 
 
 def program_name(part_name: str) -> str:
-    """The program's name for a part's name (controllers take no ``-`` in identifiers)."""
-    return part_name.replace("-", "_")
+    """The program's name for a part's name: a controller identifier (ASCII letters, digits
+    and ``_``, a letter first, at most 24 characters as KRL allows), so also a safe file
+    name whatever the part file's ``name`` holds."""
+    return _ident(part_name, 24)
 
 
 def write_program_files(

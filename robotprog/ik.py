@@ -12,7 +12,9 @@ Units: mm and rad at this module's boundary (Pinocchio works in m inside).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -29,7 +31,9 @@ __all__ = [
     "UNREACHABLE",
     "IKError",
     "PathIK",
+    "check_part_in_reach",
     "ik",
+    "load_cell_for_part",
     "pose_metrics",
     "same_configuration",
     "solve_path",
@@ -187,6 +191,85 @@ def _diagnose(cell, tips, axes, stations, cost, phis, rng) -> str:
     )
 
 
+def _reach(robot: Robot) -> float:
+    """An upper bound of the flange's distance from the robot base, mm: the sum of the
+    joint placements' lengths and the flange frame's offset (triangle inequality)."""
+    m = robot.model
+    offsets = [m.jointPlacements[j].translation for j in range(1, m.njoints)]
+    offsets.append(m.frames[robot.flange_frame].placement.translation)
+    return 1000.0 * float(sum(np.linalg.norm(x) for x in offsets))
+
+
+def _check_reach(cell: Cell, tips: np.ndarray, axes: np.ndarray, n_phi: int = 12) -> None:
+    """IKError, before any IK, when a CL pose puts the flange beyond the arm's reach for
+    every rotation about the tool axis (the part or the tool placed far off, a path in
+    other units): the solver would only grind and overflow there."""
+    phis = np.linspace(-np.pi, np.pi, n_phi, endpoint=False)
+    k = len(tips)
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd placements: inf, refused
+        T = cell.flange_targets(
+            tool_poses(
+                np.repeat(tips, n_phi, axis=0), np.repeat(axes, n_phi, axis=0), np.tile(phis, k)
+            )
+        )
+        dist = np.linalg.norm(T[:, :3, 3], axis=1).reshape(k, n_phi).min(axis=1)
+    limit = 1.05 * _reach(cell.robot) + 50.0  # margin for the rotations between the samples
+    far = np.flatnonzero(~(dist <= limit))  # NaN too
+    if far.size:
+        i = int(far[np.argmax(dist[far])])
+        shown = f"{far[:20].tolist()}"[:-1] + (", ...]" if far.size > 20 else "]")
+        raise IKError(
+            f"the path is out of the robot's reach: CL indices {shown} ({far.size} of {k} "
+            f"poses) put the flange up to {dist[i]:.4g} mm from the robot base (CL pose {i}), "
+            f"the arm reaches at most {limit - 50.0:.0f} mm (check the cell's [part] and "
+            "[tool] placements)"
+        )
+
+
+def check_part_in_reach(cell: Cell, part) -> None:
+    """IKError at once when no point of ``part``'s stock box (a :class:`cam.part.Part`) can
+    meet the tool: with the spindle on the flange, the box's nearest point lies farther from
+    the robot base than the arm's reach plus the tool's offset; with the part in the
+    gripper, the fixed spindle lies farther than the reach plus the box's farthest corner.
+    A cheap bound, checked before any planning; :func:`solve_path` checks every pose."""
+    lo, hi = np.asarray(part.stock.min, float), np.asarray(part.stock.max, float)
+    limit = 1.05 * _reach(cell.robot) + 50.0
+    T_base_world = np.linalg.inv(cell.T_world_base)
+    with np.errstate(over="ignore", invalid="ignore"):
+        if cell.setup == "robot_holds_spindle":
+            # The base origin in the part frame, and the box's point nearest to it.
+            o = (np.linalg.inv(T_base_world @ cell.T_part) @ [0.0, 0.0, 0.0, 1.0])[:3]
+            gap = float(np.linalg.norm(o - np.clip(o, lo, hi)))
+            dist = gap - float(np.linalg.norm(cell.T_tool[:3, 3]))
+        else:
+            corners = np.array([[*c, 1.0] for c in itertools.product(*zip(lo, hi, strict=True))])
+            spread = float(np.linalg.norm((corners @ cell.T_part.T)[:, :3], axis=1).max())
+            dist = float(np.linalg.norm((T_base_world @ cell.T_tool)[:3, 3])) - spread
+    if not dist <= limit:  # NaN too
+        where = "part" if cell.setup == "robot_holds_spindle" else "tool"
+        raise IKError(
+            f"the part is out of the robot's reach: the flange would be at least {dist:.4g} mm "
+            f"from the robot base, the arm reaches at most {limit - 50.0:.0f} mm (check the "
+            f"cell's [{where}] placement)"
+        )
+
+
+def load_cell_for_part(path, part) -> Cell:
+    """:func:`robotprog.cell.load_cell`, then :func:`check_part_in_reach` for ``part``: a
+    part out of the arm's reach is an InputFileError naming the cell file, before any work."""
+    from cam.errors import InputFileError, line_of_key
+    from robotprog.cell import load_cell
+
+    cell = load_cell(path)
+    try:
+        check_part_in_reach(cell, part)
+    except IKError as exc:
+        field = "part" if cell.setup == "robot_holds_spindle" else "tool"
+        text = Path(path).read_text(encoding="utf-8")
+        raise InputFileError(path, field, str(exc), line_of_key(text, field, "xyz")) from None
+    return cell
+
+
 def solve_path(
     cell: Cell,
     tips: np.ndarray,
@@ -221,6 +304,7 @@ def solve_path(
         )
     tips, axes = np.asarray(tips, float), np.asarray(axes, float)
     k = len(tips)
+    _check_reach(cell, tips, axes)
     R_base_part = (np.linalg.inv(cell.T_world_base) @ cell.T_part)[:3, :3]
     nrm = None if normals is None else np.asarray(normals, float) @ R_base_part.T
     if phi is not None:

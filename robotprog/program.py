@@ -184,6 +184,11 @@ def _cl_at(cl: CutterLocations, phi: np.ndarray, x: np.ndarray):
 def build_program(cell: Cell, cl: CutterLocations, path_ik: PathIK) -> RobotProgram:
     """Sample the CL path at the cell's controller cycle and solve every sample (warm-started
     from the interpolated CL joint solution)."""
+    from cam.limits import BYTES_PER_SAMPLE, check_size
+
+    n = cl.t[-1] / cell.cycle + 2
+    what = f"a program of {n:.3g} samples ({cl.t[-1]:.3g} s at a {cell.cycle:g} s cycle)"
+    check_size(n * BYTES_PER_SAMPLE, what, cell.path, "controller_cycle_s")
     t = np.arange(0.0, cl.t[-1] + 1e-12, cell.cycle)
     if t[-1] < cl.t[-1] - 1e-12:
         t = np.append(t, cl.t[-1])

@@ -22,6 +22,7 @@ import numpy as np
 import pinocchio as pin
 
 from cam.errors import InputFileError, line_of_key, read_toml
+from cam.paths import resolve_file_path
 
 __all__ = [
     "MDHJoint",
@@ -160,13 +161,33 @@ class Robot:
 
     def fk_many(self, Q: np.ndarray) -> np.ndarray:
         """T_base_flange (k, 4, 4) in mm for Q : (k, n) rad."""
+        return self._memo("fk", Q, self._fk_many)
+
+    def _fk_many(self, Q: np.ndarray) -> np.ndarray:
         data = self.data
         out = np.empty((len(Q), 4, 4))
-        for i, q in enumerate(np.asarray(Q, float)):
+        for i, q in enumerate(Q):
             pin.framesForwardKinematics(self.model, data, q)
             out[i] = data.oMf[self.flange_frame].homogeneous
         out[:, :3, 3] *= 1000.0
         return out
+
+    @cached_property
+    def _recent(self) -> dict:
+        return {}
+
+    def _memo(self, kind: str, Q: np.ndarray, compute) -> np.ndarray:
+        """compute(Q) for a (k, n) joint path, remembered for the last few paths: the
+        execution and the effects ask for the same path's kinematics many times."""
+        Q = np.ascontiguousarray(Q, float)
+        key = (kind, Q.shape, Q.tobytes())
+        recent = self._recent
+        if key not in recent:
+            if len(recent) >= _MEMO_PATHS:
+                del recent[next(iter(recent))]
+            recent[key] = compute(Q)
+            recent[key].flags.writeable = False
+        return recent[key].copy()
 
     def with_link_errors(self, dl: np.ndarray) -> Robot:
         """The same robot with every joint placement lengthened by dl : (n,) mm along its
@@ -194,6 +215,13 @@ class Robot:
         J[:3] *= 1000.0
         return J
 
+    def jacobians(self, Q: np.ndarray) -> np.ndarray:
+        """(k, 6, n) flange Jacobians of :meth:`jacobian` along a path Q : (k, n) rad."""
+        return self._memo("jacobian", Q, lambda Q: np.array([self.jacobian(q) for q in Q]))
+
+
+_MEMO_PATHS = 8  # joint paths whose kinematics a Robot remembers
+
 
 def _fail(path: Path, text: str, table: str, key: str | None, problem: str, index: int = 0):
     field_name = (
@@ -202,7 +230,39 @@ def _fail(path: Path, text: str, table: str, key: str | None, problem: str, inde
     raise InputFileError(path, field_name, problem, line_of_key(text, table, key, index))
 
 
-def _number(path, text, t, table, key, index=0, default=None, positive=False) -> float:
+def _build_urdf(path: Path, text: str, urdf_path: Path) -> pin.Model:
+    """Pinocchio's model of the URDF file named by the robot file ``path`` (field ``urdf``);
+    a missing, unreadable or broken URDF is an InputFileError naming both files. urdfdom
+    writes its own complaint to the process's stderr: it is caught and put in the message."""
+    import os
+    import tempfile
+    import xml.etree.ElementTree as ET
+
+    if not urdf_path.is_file():
+        _fail(path, text, "", "urdf", f"URDF file {urdf_path} not found")
+    try:
+        ET.parse(urdf_path)
+    except (ET.ParseError, OSError, UnicodeDecodeError) as exc:
+        _fail(path, text, "", "urdf", f"URDF file {urdf_path} is not valid XML ({exc})")
+    with tempfile.TemporaryFile() as err:
+        saved = os.dup(2)
+        os.dup2(err.fileno(), 2)
+        try:
+            return pin.buildModelFromUrdf(str(urdf_path))
+        except (ValueError, RuntimeError) as exc:
+            os.dup2(saved, 2)
+            err.seek(0)
+            said = [x.strip() for x in err.read().decode("utf-8", "replace").splitlines()]
+            why = next((x.removeprefix("Error:").strip() for x in said if x), str(exc))
+            _fail(path, text, "", "urdf", f"URDF file {urdf_path} is not a valid URDF ({why})")
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def _number(
+    path, text, t, table, key, index=0, default=None, positive=False, nonneg=False
+) -> float:
     if key not in t:
         if default is not None:
             return default
@@ -212,6 +272,8 @@ def _number(path, text, t, table, key, index=0, default=None, positive=False) ->
         _fail(path, text, table, key, f"must be a finite number, got {x!r}", index)
     if positive and x <= 0:
         _fail(path, text, table, key, f"must be positive, got {x!r}", index)
+    if nonneg and x < 0:
+        _fail(path, text, table, key, f"must not be negative, got {x!r}", index)
     return float(x)
 
 
@@ -291,8 +353,9 @@ def load_robot(path: str | Path) -> Robot:
         upper.append(math.radians(hi))
         v = _number(path, text, t, "joint", "velocity_deg_s", i, nan, positive=True)
         vel.append(math.radians(v))
-        stiff.append(_number(path, text, t, "joint", "stiffness_nm_per_rad", i, float("nan")))
-        masses.append(_number(path, text, t, "joint", "mass_kg", i, 0.0))
+        absent = float("nan")  # no stiffness: a model that needs it says so
+        stiff.append(_number(path, text, t, "joint", "stiffness_nm_per_rad", i, absent, True))
+        masses.append(_number(path, text, t, "joint", "mass_kg", i, 0.0, nonneg=True))
     if kind == "mdh":
         model = build_mdh_model(joints, str(data.get("name", path.stem)), masses)
         frame = model.getFrameId("flange")
@@ -300,7 +363,8 @@ def load_robot(path: str | Path) -> Robot:
         urdf = data.get("urdf")
         if not isinstance(urdf, str):
             _fail(path, text, "", "urdf", "needs the URDF file name (relative to this file)")
-        model = pin.buildModelFromUrdf(str((path.parent / urdf).resolve()))
+        urdf_path = resolve_file_path(path, urdf, "urdf", line_of_key(text, "", "urdf"))
+        model = _build_urdf(path, text, urdf_path)
         if model.nq != len(rows):
             _fail(
                 path,

@@ -124,8 +124,9 @@ def test_a_rerun_skips_the_inputs_that_are_up_to_date(batch):
     assert again.exit_code == 1
     assert f"{GOOD} up to date" in again.output
     after = file_hashes(out)
-    assert {k: v for k, v in after.items() if k.name != "summary.csv"} == {
-        k: v for k, v in batch.outputs.items() if k.name != "summary.csv"
+    rewritten = ("summary.csv", ".robomill-files")  # the summary, the folder's file list
+    assert {k: v for k, v in after.items() if k.name not in rewritten} == {
+        k: v for k, v in batch.outputs.items() if k.name not in rewritten
     }
     assert file_hashes(inp) == batch.before  # inputs never modified
 

@@ -3,7 +3,8 @@
 The UI runs in this process on the bundled sample (xiong2020-blade, kr210-flank, the
 default world's cut simulated and measured) with a model of one effect and the
 diagnosis test double of test_web, so the server-side state can be checked after clicks.
-Screenshots go to out/screenshots/ (test artefacts; the README's come from the real
+Screenshots go to out/browser-screenshots/ (test artefacts, written as robomill writes
+its outputs so that ``robomill demo -o out`` stays possible; the README's come from the real
 diagnosis, not this double). ``make test`` installs Debian's chromium
 (tools/setup.sh --browser); without it the tests are skipped only when not running as
 root.
@@ -25,7 +26,7 @@ import pytest
 from tests.test_web import FakeBackend, synthetic_points
 
 ROOT = Path(__file__).resolve().parents[1]
-SHOTS = ROOT / "out" / "screenshots"
+SHOTS = ROOT / "out" / "browser-screenshots"
 FLAGS = [
     "--headless",
     "--no-sandbox",  # required as root
@@ -179,10 +180,13 @@ def page(browser, ui, requests):
 
 
 def _shot(pg, name: str) -> np.ndarray:
-    """The settled page, saved as ``out/screenshots/<name>.png``; its pixels."""
-    SHOTS.mkdir(parents=True, exist_ok=True)
+    """The settled page, saved as ``out/browser-screenshots/<name>.png``; its pixels."""
+    from cam import atomic
+    from cam.outdir import OutputFolder
+
     data = _settled(pg)
-    (SHOTS / f"{name}.png").write_bytes(data)
+    with OutputFolder(SHOTS, command="test_browser"):
+        atomic.write_bytes(SHOTS / f"{name}.png", data)
     return _png(data)
 
 

@@ -366,3 +366,13 @@ def test_unknown_and_missing_files(tmp_path):
     path.with_suffix(".csv").write_text("x,y,z\n1,2,3\n")
     with pytest.raises(InputFileError, match="probe_radius: must be a length >= 0"):
         load_points(path.with_suffix(".csv"), probe_radius=-3.0)
+
+
+def test_coordinates_beyond_100_km_are_refused_after_the_unit_conversion(tmp_path):
+    path = tmp_path / "export.csv"
+    rows = ["P1,99999.0,0,0", "P2,0,-150000,0", "P3,0,0,1"]  # metres: P2 1.5e8 mm away
+    path.write_text("Point,X [m],Y [m],Z [m]\n" + "\n".join(rows) + "\n", encoding="utf-8")
+    exc = _fails(path, 3, "coordinate -1.5e+08 mm", probe_radius=0)
+    assert exc.field == "y"
+    path.write_text("Point,X [m],Y [m],Z [m]\n" + "\n".join(rows[::2]) + "\n", encoding="utf-8")
+    assert load_points(path, probe_radius=0).xyz[0, 0] == pytest.approx(99999e3)

@@ -352,7 +352,8 @@ def test_loop_names_a_bad_model_file(tmp_path):
 
     bad = tmp_path / "model.toml"
     bad.write_text('format = "robomill-model"\nversion = 1\n[[effect]]\ntype = "Bogus"\n')
-    args = ["loop", str(XIONG), "--cell", str(CELL), "-o", str(tmp_path), "--model", str(bad)]
+    out = tmp_path / "out"  # not the folder holding the model file: that one is the user's
+    args = ["loop", str(XIONG), "--cell", str(CELL), "-o", str(out), "--model", str(bad)]
     res = CliRunner().invoke(main, args)
     assert res.exit_code != 0 and "Traceback" not in res.output
     assert f"{bad}:4: effect[0].type: must be one of" in res.output

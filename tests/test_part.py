@@ -176,6 +176,47 @@ def test_bad_part_file_message(tmp_path, old, new, field, words, line_key):
     assert hashlib.sha256(path.read_bytes()).hexdigest() == before
 
 
+# Ranges of docs/formats.md: (old text, new text, field; None = accepted), at and beyond.
+RANGES = [
+    ("flutes = 3", "flutes = 20", None),
+    ("flutes = 3", "flutes = 21", "tool.flutes"),
+    ("helix_angle_deg = 30.0", "helix_angle_deg = 89.9", None),
+    ("helix_angle_deg = 30.0", "helix_angle_deg = 90.0", "tool.helix_angle_deg"),
+    ("spindle_speed_rpm = 6000.0", "spindle_speed_rpm = 200000.0", None),
+    ("spindle_speed_rpm = 6000.0", "spindle_speed_rpm = 200001.0", "cutting.spindle_speed_rpm"),
+    ("feed_mm_per_min = 600.0", "feed_mm_per_min = 120000.0", None),
+    ("feed_mm_per_min = 600.0", "feed_mm_per_min = 120001.0", "cutting.feed_mm_per_min"),
+    ("= 600000.0", "= 1200000.0", None),
+    ("= 600000.0", "= 1300000.0", "tool.youngs_modulus_n_per_mm2"),
+    ("stick_out = 35.0", "stick_out = 500.0", None),
+    ("stick_out = 35.0", "stick_out = 501.0", "tool.stick_out"),
+    ("k_te_n_per_mm = 7.53", "k_te_n_per_mm = 1001.0", "material.k_te_n_per_mm"),
+    ("min = [-75.0, 20.0, -22.0]", "min = [-1e6, 20.0, -22.0]", None),
+    ("min = [-75.0, 20.0, -22.0]", "min = [-1.000001e6, 20.0, -22.0]", "stock.min"),
+    ("[-65, 55, -2]", '["-65", 55, -2]', "surface.p"),
+    ("[-65, 55, -2]", "[-65, true, -2]", "surface.p"),
+    ('name = "C"', 'name = "C-2_x"', None),
+    ('name = "C"', 'name = "A"', "datum[2].name"),
+    ('name = "C"', 'name = "../C"', "datum[2].name"),
+    ('name = "C"', 'name = "C D"', "datum[2].name"),
+    ('name = "C"', 'name = ""', "datum[2].name"),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "field"), RANGES, ids=[r[1] for r in RANGES])
+def test_field_ranges(tmp_path, old, new, field):
+    path = _edit(tmp_path, old, new)
+    if field is None:
+        load_part(path)
+        return
+    with pytest.raises(InputFileError) as info:
+        load_part(path)
+    assert info.value.field == field, str(info.value)
+    assert info.value.line is not None
+    key = field.split(".")[-1]
+    assert path.read_text().splitlines()[info.value.line - 1].startswith(f"{key} ="), key
+
+
 def test_missing_file():
     with pytest.raises(InputFileError, match="file not found"):
         load_part(ROOT / "no-such-part.toml")

@@ -161,11 +161,13 @@ def test_program_cli_on_every_sample_part(sample_part_path, tmp_path):
 
 @pytest.mark.slow
 def test_program_cli_names_unreachable_poses(tmp_path):
-    text = CELL.read_text().replace("xyz = [1800.0, 0.0, 700.0]", "xyz = [6000.0, 0.0, 700.0]")
+    # 3.3 m out: beyond what the arm reaches in any orientation, within the bound that
+    # refuses a part before planning (a part 6 m out is refused there, tests/test_validation.py)
+    text = CELL.read_text().replace("xyz = [1800.0, 0.0, 700.0]", "xyz = [3300.0, 0.0, 700.0]")
     cell = tmp_path / "far.toml"
     cell.write_text(text.replace("../robots/", str(CELL.parent.parent / "robots") + "/"))
     res = CliRunner().invoke(
-        main, ["program", str(XIONG), "--cell", str(cell), "-o", str(tmp_path)]
+        main, ["program", str(XIONG), "--cell", str(cell), "-o", str(tmp_path / "out")]
     )
     assert res.exit_code == 2
     assert "CL indices" in res.output and str(cell) in res.output

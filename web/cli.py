@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from compensation.cli.options import (
+    Quantity,
     cell_option,
     file_option,
     model_option,
@@ -19,6 +20,24 @@ from compensation.cli.options import (
 )
 
 __all__ = ["ui"]
+
+
+def _host(ctx, param, value: str) -> str:
+    """The --host value once it resolves to an address of this machine (a server bound to
+    anything else would never answer); click.BadParameter otherwise, at once."""
+    import socket
+
+    try:
+        info = socket.getaddrinfo(value, None, type=socket.SOCK_STREAM)[0]
+        family, kind, proto, _name, addr = info
+        with socket.socket(family, kind, proto) as s:
+            s.bind((addr[0], 0))
+    except (OSError, UnicodeError) as exc:  # gaierror: not resolvable; errno 99: not ours
+        why = getattr(exc, "strerror", None) or str(exc)
+        raise click.BadParameter(
+            f"{value!r} is not an interface of this machine ({why}); e.g. 127.0.0.1 or 0.0.0.0"
+        ) from None
+    return value
 
 
 @click.command("ui")
@@ -32,19 +51,22 @@ __all__ = ["ui"]
 @model_option("Model file of the diagnosis.", "model", default=None)
 @world_option("World file to simulate (default: default.toml).", "world")
 @setting(
-    "--host", default="127.0.0.1", help="Interface to bind; 0.0.0.0 opens the page to the network."
+    "--host",
+    default="127.0.0.1",
+    callback=_host,
+    help="Interface to bind; 0.0.0.0 opens the page to the network.",
 )
 @setting(
     "--port",
-    type=click.IntRange(0, 65535),
+    type=Quantity("", 0, 65535, integer=True),
     default=8080,
-    help="Port (0: any free one; a busy one moves to the next free port).",
+    help="Port (0: any free one; a busy one moves to the next free port, and says so).",
 )
 @click.option(
     "--data-dir",
     "data_dirs",
     multiple=True,
-    type=click.Path(file_okay=False, path_type=Path),
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
     help="Folder whose files the page offers (repeatable; default: samples/).",
 )
 @out_option(Path("out"), "Output folder: simulated points and exports (also offered in the page).")
@@ -76,6 +98,8 @@ def ui(part, cell, points, model, world, host, port, data_dirs, out_dir) -> None
     # A service manager's stop closes the port cleanly; installed before the URL is
     # printed, since whoever reads it may stop the server at once.
     signal.signal(signal.SIGTERM, stop)
+    if port and app.port != port:
+        click.echo(f"robomill ui: port {port} is busy; serving on port {app.port} instead")
     click.echo(f"robomill ui: {app.url}  (Ctrl+C stops it)")
     try:
         while True:

@@ -121,7 +121,7 @@ def simulate_cut(part, cell, world, program, k: int, out_dir: Path, sources: Sou
         raise StepFailed(f"{sources.cell}: {exc}") from exc
     except ValueError as exc:  # an effect that cannot act in this cell
         raise StepFailed(f"{sources.world}: {exc}") from exc
-    folder = Path(out_dir) / part.name / "ui" / (f"iteration_{k}" if k else "")
+    folder = Path(out_dir) / part.file_name / "ui" / (f"iteration_{k}" if k else "")
     return sim, write_points(folder / "points.csv", sim.points)
 
 

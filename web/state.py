@@ -360,7 +360,8 @@ class Workspace:
 
         if self.sources.points is not None:
             self._say("reading the measured points", 0.3)
-            self.points = load_points(self.sources.points)
+            datums = None if self.part is None else [d.name for d in self.part.datums]
+            self.points = load_points(self.sources.points, datums=datums)
             self.points_file = self.sources.points
         elif self.world is not None:
             self._simulate(self.program, 0)
@@ -548,7 +549,7 @@ class Workspace:
                 self._fail("measure a part first")
             planned = self._plan_compensation()
             self._say("writing the program and the reports", 0.7)
-            out = self.out_dir / self.part.name / "ui-export"
+            out = self.out_dir / self.part.file_name / "ui-export"
             source = self.label(self.points_file) if self.points_file else "simulated"
             files = pipeline.write_export(
                 out, self.part, self.measurement, planned, source, self.tolerance, self.iterations

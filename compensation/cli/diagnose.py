@@ -9,9 +9,11 @@ from pathlib import Path
 import click
 
 from cam.errors import InputFileError
+from cam.limits import BYTES_PER_DEXEL
 from compensation.cli.base import shown
 from compensation.cli.options import (
     SAMPLE_MODELS,
+    Grid,
     cell_option,
     model_option,
     out_option,
@@ -28,16 +30,6 @@ def print_diagnosis(d, refit=None) -> None:
     from compensation.diagnose import diagnosis_text
 
     click.echo(diagnosis_text(d, refit).rstrip("\n"))
-
-
-def _dexel_grid(dexels: str) -> tuple[int, ...]:
-    try:
-        grid = tuple(int(x) for x in dexels.lower().split("x"))
-        if len(grid) != 2 or min(grid) < 2:
-            raise ValueError
-    except ValueError:
-        raise click.BadParameter(f"expected N_UxN_V, e.g. 200x30; got {dexels!r}") from None
-    return grid
 
 
 def _check_effects(model, model_file, add, candidates: str) -> list[str] | None:
@@ -80,8 +72,8 @@ def _check_effects(model, model_file, add, candidates: str) -> list[str] | None:
 )
 @setting(
     "--dexels",
+    type=Grid(example="200x30", bytes_per_point=BYTES_PER_DEXEL, what="dexel grid"),
     default="200x30",
-    metavar="N_UxN_V",
     help="Dexel grid of the model's cut simulation.",
 )
 @out_option(Path("out/diagnosis"), "Output folder.")
@@ -93,14 +85,13 @@ def diagnose(points_file, part_file, cell_file, model_file, candidates, add, dex
     from compensation.diagnose import diagnose as run
     from compensation.model import load_model
     from metrology.importers import load_points
-    from robotprog.cell import load_cell
-    from robotprog.ik import IKError
+    from robotprog.ik import IKError, load_cell_for_part
 
-    grid = _dexel_grid(dexels)
+    grid = dexels
     part = load_part(part_file)
-    cell = load_cell(cell_file)
+    cell = load_cell_for_part(cell_file, part)
     model = load_model(model_file)
-    points = load_points(points_file)
+    points = load_points(points_file, datums=[d.name for d in part.datums])
     cand = _check_effects(model, model_file, add, candidates)
     with click.progressbar(length=1 + len(add), label="diagnosing") as bar:
         try:

@@ -10,6 +10,7 @@ import numpy as np
 from cam.errors import InputFileError
 from compensation.cli.options import (
     DEFAULT_WORLD,
+    Quantity,
     cell_option,
     out_option,
     part_argument,
@@ -18,6 +19,8 @@ from compensation.cli.options import (
 )
 
 __all__ = ["ilc", "program_head"]
+
+_MIN_SAMPLES = 50  # the shortest program an ILC learns on: its filters need a few periods
 
 
 def program_head(program, duration: float | None):
@@ -60,11 +63,25 @@ def _print_ilc(run, method: str) -> None:
     default="armside",
     help="ILC law (see compensation.sim.ilc.run_method).",
 )
-@setting("--iterations", type=click.IntRange(1, 30), default=3)
-@click.option("--q-cutoff", type=float, default=None, help="Q filter cut-off, Hz.")
-@setting("--els-h", "h", type=float, default=1000.0, help="ELS regularisation h.")
-@click.option(
-    "--duration", type=float, default=None, help="Learn on the program's first seconds only."
+@setting("--iterations", type=Quantity("iterations", 1, 30, integer=True), default=3)
+@setting(
+    "--q-cutoff",
+    type=Quantity("Hz", 0.0, 1e6, min_open=True),
+    default=None,
+    help="Q filter cut-off, Hz (below the controller's Nyquist frequency).",
+)
+@setting(
+    "--els-h",
+    "h",
+    type=Quantity("(dimensionless)", 0.0, 1e12, min_open=True),
+    default=1000.0,
+    help="ELS regularisation h.",
+)
+@setting(
+    "--duration",
+    type=Quantity("s", 0.0, 1e5, min_open=True),
+    default=None,
+    help="Learn on the program's first seconds only.",
 )
 @out_option(Path("out"), "Files go to OUT/<part name>/ilc-<method>/.")
 def ilc(part, cell_file, world_file, method, iterations, q_cutoff, h, duration, out_dir):
@@ -72,13 +89,25 @@ def ilc(part, cell_file, world_file, method, iterations, q_cutoff, h, duration, 
     error per iteration, plots, and the corrected program files."""
     from cam.part import load_part
     from compensation.sim import ilc_setup, load_world, run_method, write_ilc
-    from robotprog.cell import load_cell
     from robotprog.export import program_name
-    from robotprog.ik import IKError
+    from robotprog.ik import IKError, load_cell_for_part
     from robotprog.program import nominal_program
 
     p = load_part(part)
-    cell = load_cell(cell_file)
+    cell = load_cell_for_part(cell_file, p)
+    nyquist = 0.5 / cell.cycle
+    if q_cutoff is not None and q_cutoff >= nyquist:
+        raise click.BadParameter(
+            f"needs a finite number in (0, {nyquist:g}) Hz (the Nyquist frequency of the "
+            f"cell's {cell.cycle:g} s cycle), got {q_cutoff:g}",
+            param_hint="'--q-cutoff'",
+        )
+    if duration is not None and duration < _MIN_SAMPLES * cell.cycle:
+        raise click.BadParameter(
+            f"needs at least {_MIN_SAMPLES} controller cycles ({_MIN_SAMPLES * cell.cycle:g} s), "
+            f"got {duration:g} s",
+            param_hint="'--duration'",
+        )
     world = load_world(world_file or DEFAULT_WORLD, p)
     try:
         prog = nominal_program(p, cell)
@@ -96,7 +125,7 @@ def ilc(part, cell_file, world_file, method, iterations, q_cutoff, h, duration, 
             h=h,
             progress=lambda msg: bar.update(1),
         )
-    out = out_dir / p.name / f"ilc-{method}"
+    out = out_dir / p.file_name / f"ilc-{method}"
     files = write_ilc(run, out, program_name(p.name))
     click.echo(
         f"{method} ILC of {p.name} on {cell.robot.name} in world {world.name}: "

@@ -10,7 +10,16 @@ import click
 from cam.errors import InputFileError
 from cam.part import load_part
 from compensation.cli.base import UserError, shown
-from compensation.cli.options import cell_option, out_option, part_option, points_argument, setting
+from compensation.cli.options import (
+    Dofs,
+    Quantity,
+    cell_option,
+    out_option,
+    part_option,
+    points_argument,
+    setting,
+)
+from compensation.interrupts import interruptible
 
 __all__ = ["compensate", "measure_report", "print_measurement"]
 
@@ -19,18 +28,21 @@ __all__ = ["compensate", "measure_report", "print_measurement"]
 @click.argument("inputs", nargs=-1, required=True, metavar="POINTS...")
 @part_option()
 @cell_option()
-@setting("--jobs", type=click.IntRange(1, 64), default=1, help="Worker processes.")
+@setting(
+    "--jobs", type=Quantity("processes", 1, 64, integer=True), default=1, help="Worker processes."
+)
 @click.option("--force", is_flag=True, help="Redo inputs whose outputs are up to date.")
 @out_option(Path("out/compensated"), "One folder per input, and summary.csv.")
+@interruptible()
 def compensate(inputs, part_file, cell_file, jobs, force, out_dir):
     """Batch compensation: measured point files (files, folders, globs) to compensated
     robot programs."""
     from compensation.batch import expand_inputs, run_batch
 
     load_part(part_file)  # a bad part or cell file stops here, before any work
-    from robotprog.cell import load_cell
+    from robotprog.ik import load_cell_for_part
 
-    load_cell(cell_file)
+    load_cell_for_part(cell_file, load_part(part_file))
     try:
         n = len(expand_inputs(inputs))
     except ValueError as exc:
@@ -70,6 +82,14 @@ def _column_map(columns: tuple[str, ...]) -> dict:
     return mapping
 
 
+def _reject(ctx, param, value: float) -> float:
+    if 0 < value < 1:  # would throw away most of a normal sample as outliers
+        raise click.BadParameter(
+            f"needs 0 (keep all) or a finite number in [1, 100] robust sigmas, got {value:g}"
+        )
+    return value
+
+
 @click.command("measure-report")
 @points_argument
 @part_option()
@@ -86,34 +106,51 @@ def _column_map(columns: tuple[str, ...]) -> dict:
     help="Column of a tracker export for x, y, z, label, feature or t (repeatable).",
 )
 @click.option("--units", type=click.Choice(["mm", "m", "in"]), help="Length unit of the file.")
-@click.option("--probe-radius", type=float, help="Probe ball radius, mm (tracker exports).")
-@click.option("--lock", default="", metavar="DOFS", help="Fine alignment: fixed DOFs, e.g. tz,rz.")
+@setting(
+    "--probe-radius",
+    type=Quantity("mm", 0.0, 100.0),
+    help="Probe ball radius, mm (tracker exports).",
+)
+@click.option("--lock", type=Dofs(), default="", help="Fine alignment: fixed DOFs, e.g. tz,rz.")
 @setting(
     "--reject",
-    type=float,
+    type=Quantity("robust sigmas", 0.0, 100.0),
+    callback=_reject,
     default=4.0,
-    help="Gross outliers: random residuals beyond this many robust sigmas (0 keeps all).",
+    help="Gross outliers: random residuals beyond this many robust sigmas (0 keeps all; "
+    "else at least 1).",
 )
-@setting("--tolerance", type=float, default=0.05, help="Tolerance band drawn on the plots, mm.")
+@setting(
+    "--tolerance",
+    type=Quantity("mm", 0.0, 100.0, min_open=True),
+    default=0.05,
+    help="Tolerance band drawn on the plots, mm.",
+)
 @out_option(Path("out"), "Files go to OUT/<points file name>/.")
 def measure_report(
     points_file, part_file, frame, columns, units, probe_radius, lock, reject, tolerance, out_dir
 ):
     """Align measured points to the part, split the error and write the inspection report."""
+    from cam.outdir import claim, safe_name
     from metrology.importers import load_points
     from metrology.report import measure, write_measure_report
 
+    # Refused before any work when the report would land on its own input.
+    folder = claim(out_dir / safe_name(points_file.stem, "points"))
     mapping = _column_map(columns)
     part = load_part(part_file)
     points = load_points(
-        points_file, columns=mapping or None, units=units, probe_radius=probe_radius
+        points_file,
+        columns=mapping or None,
+        units=units,
+        probe_radius=probe_radius,
+        datums=[d.name for d in part.datums],
     )
-    locks = tuple(x.strip() for x in lock.split(",") if x.strip())
     try:
-        m = measure(part, points, frame=frame, reject=reject or None, lock=locks)
+        m = measure(part, points, frame=frame, reject=reject or None, lock=lock)
     except ValueError as exc:
         raise InputFileError(points_file, "", str(exc)) from None
-    files = write_measure_report(part, m, out_dir / points_file.stem, tolerance)
+    files = write_measure_report(part, m, folder, tolerance)
     click.echo(f"measured {part.name}: {len(m.labels)} surface points of {points_file.name}")
     print_measurement(m, frame)
     for f in files:

@@ -13,13 +13,22 @@ import numpy as np
 
 from cam import atomic
 from cam.errors import InputFileError
+from cam.limits import BYTES_PER_CHECK_POINT, BYTES_PER_FIT_TARGET
 from cam.part import Part, load_part
 from cam.plan import ToolPath, plan_tool_path, write_tool_path
 from cam.ruled import RuledSurface, ruled_surface_facts
 from cam.surface import surface_area, tessellate
 from cam.toolpath import ToolPathError, ToolPathWarning
 from compensation.cli.base import shown
-from compensation.cli.options import FILE, cell_option, out_option, part_argument, setting
+from compensation.cli.options import (
+    FILE,
+    Grid,
+    Quantity,
+    cell_option,
+    out_option,
+    part_argument,
+    setting,
+)
 from robotprog.formats import PROGRAM_CHUNK, PROGRAM_FORMATS
 
 __all__ = [
@@ -79,7 +88,7 @@ def part_report(part: Part, out_dir: Path | None, chord_tol: float = 0.01) -> di
     }
     if out_dir is not None:
         tess = tessellate(s, chord_tol)
-        target = out_dir / part.name
+        target = out_dir / part.file_name
         ply = atomic.write_bytes(target / "surface.ply", tess.mesh.export(file_type="ply"))
         stl = atomic.write_bytes(target / "surface.stl", tess.mesh.export(file_type="stl"))
         facts["mesh"] = {
@@ -159,7 +168,7 @@ def print_part_report(f: dict) -> None:
 @out_option(None, "Write surface.ply, surface.stl and facts.json to OUT/<part name>/.")
 @setting(
     "--chord-tol",
-    type=click.FloatRange(min=1e-5, min_open=False),
+    type=Quantity("mm", 1e-5, 100.0),
     default=0.01,
     help="Largest distance (mm) of the mesh from the surface.",
 )
@@ -171,18 +180,6 @@ def part_info(part: Path, out_dir: Path | None, chord_tol: float, as_json: bool)
         click.echo(json.dumps(facts, indent=2))
     else:
         print_part_report(facts)
-
-
-def _grid(ctx, param, value: str) -> tuple[int, int]:
-    try:
-        a, b = (int(x) for x in value.lower().split("x"))
-        if a < 2 or b < 2:
-            raise ValueError
-    except ValueError:
-        raise click.BadParameter(
-            f"expected N_UxN_V with both at least 2, e.g. 20x10; got {value!r}"
-        ) from None
-    return a, b
 
 
 def _um(mm: float | None, digits: int) -> str:
@@ -237,30 +234,40 @@ def plan_quietly(part: Part, **kw) -> ToolPath:
 @out_option(Path("out"), "Files go to OUT/<part name>/.")
 @setting(
     "--grid",
-    callback=_grid,
+    type=Grid(bytes_per_point=BYTES_PER_FIT_TARGET, what="grid of fit targets"),
     default="20x10",
     help="Fit targets: a N_U x N_V grid on the design surface.",
 )
-@setting("--check-grid", callback=_grid, default="200x30", help="Independent envelope check grid.")
+@setting(
+    "--check-grid",
+    type=Grid(example="200x30", bytes_per_point=BYTES_PER_CHECK_POINT, what="check grid"),
+    default="200x30",
+    help="Independent envelope check grid.",
+)
 @setting(
     "--chord-tol",
-    type=click.FloatRange(min=1e-6),
+    type=Quantity("mm", 1e-6, 10.0),
     default=1e-3,
     help="Chordal tolerance of the cutter locations, mm.",
 )
 @setting(
     "--overrun",
-    type=click.FloatRange(min=0.0),
+    type=Quantity("mm", 0.0, 100.0),
     default=0.1,
     help="How far the cutter's end face passes below the design's tip edge, mm.",
 )
 @setting(
     "--tol",
-    type=click.FloatRange(min=0.0),
+    type=Quantity("mm", 0.0, 10.0),
     default=1e-4,
     help="Stop the fit once max |d - R| is below this, mm.",
 )
-@setting("--max-iter", type=click.IntRange(min=1), default=200, help="Most LP steps of the fit.")
+@setting(
+    "--max-iter",
+    type=Quantity("LP steps", 1, 100_000, integer=True),
+    default=200,
+    help="Most LP steps of the fit.",
+)
 def toolpath(part: Path, out_dir: Path, grid, check_grid, chord_tol, overrun, tol, max_iter):
     """Plan the flank-milling tool path of a part and check its envelope independently."""
     p = load_part(part)
@@ -273,7 +280,7 @@ def toolpath(part: Path, out_dir: Path, grid, check_grid, chord_tol, overrun, to
         tol=tol,
         max_iter=max_iter,
     )
-    toolpath_report(tp, write_tool_path(tp, out_dir / p.name))
+    toolpath_report(tp, write_tool_path(tp, out_dir / p.file_name))
 
 
 def _formats(ctx, param, value: str) -> tuple[str, ...]:
@@ -310,22 +317,24 @@ def _formats(ctx, param, value: str) -> tuple[str, ...]:
 )
 @setting(
     "--chunk",
-    type=click.IntRange(min=1),
+    type=Quantity("points", 1, 10_000_000, integer=True),
     default=PROGRAM_CHUNK,
     help="Most points per KRL/RAPID subprogram (controller memory).",
 )
 def program(part, cell_file, cl_file, out_dir, formats, objective, chunk):
     """Turn a part's tool path into a robot program (IK, timing, exports, reachability)."""
-    from cam.cl import read_cl
+    from cam.cl import check_cl_for_part, read_cl
+    from robotprog.ik import load_cell_for_part
     from robotprog.program import NOMINAL_CHECK_GRID
 
     p = load_part(part)
-    cl = (
-        read_cl(cl_file)
-        if cl_file is not None
-        else plan_quietly(p, check_grid=NOMINAL_CHECK_GRID).cl
-    )
-    write_program(p, cell_file, cl, out_dir / p.name, formats, objective, chunk)
+    load_cell_for_part(cell_file, p)  # a bad cell, or a part out of reach: before the work
+    if cl_file is not None:
+        cl = read_cl(cl_file)
+        check_cl_for_part(cl_file, cl, p)
+    else:
+        cl = plan_quietly(p, check_grid=NOMINAL_CHECK_GRID).cl
+    write_program(p, cell_file, cl, out_dir / p.file_name, formats, objective, chunk)
 
 
 def write_program(

@@ -17,6 +17,7 @@ from compensation.cli.options import (
     DEMO_DIAGNOSIS_WORLD,
     DEMO_MODEL,
     DEMO_PART,
+    Quantity,
     cell_option,
     model_option,
     out_option,
@@ -25,6 +26,7 @@ from compensation.cli.options import (
     setting,
     world_option,
 )
+from compensation.interrupts import interruptible
 
 __all__ = ["demo", "loop", "print_loop", "run_loop", "simulate"]
 
@@ -40,15 +42,17 @@ _SAMPLE_WORLD = "samples/worlds/default.toml"  # how --help shows DEFAULT_WORLD
     show_default=_SAMPLE_WORLD,
 )
 @out_option(Path("out"), "Files go to OUT/<part name>/.")
+@interruptible()
 def simulate(part, cell_file, world_file, out_dir):
     """Machine a part in a simulated world and measure it with the simulated tracker."""
+    from cam.outdir import claim
     from compensation.sim import load_world, write_simulation
     from compensation.sim import simulate as run_world
-    from robotprog.cell import load_cell
-    from robotprog.ik import IKError
+    from robotprog.ik import IKError, load_cell_for_part
 
     p = load_part(part)
-    cell = load_cell(cell_file)
+    folder = claim(out_dir / p.file_name)  # before the work: never onto an input
+    cell = load_cell_for_part(cell_file, p)
     world = load_world(world_file, p)
     try:
         sim = run_world(p, cell, world)
@@ -56,7 +60,7 @@ def simulate(part, cell_file, world_file, out_dir):
         raise InputFileError(cell_file, "", str(exc)) from None
     except ValueError as exc:  # an effect that cannot act in this cell
         raise InputFileError(world_file, "", str(exc)) from None
-    files = write_simulation(sim, out_dir / p.name)
+    files = write_simulation(sim, folder)
     st = sim.error_stats()
     click.echo(
         f"simulated {p.name} in world {world.name} ({len(world.effects)} effects, "
@@ -82,10 +86,10 @@ def simulate(part, cell_file, world_file, out_dir):
 @world_option(
     "World file of the simulated cell.", default=DEFAULT_WORLD, show_default=_SAMPLE_WORLD
 )
-@setting("--iterations", type=click.IntRange(0, 10), default=3)
+@setting("--iterations", type=Quantity("iterations", 0, 10, integer=True), default=3)
 @setting(
     "--floor-runs",
-    type=click.IntRange(0, 20),
+    type=Quantity("runs", 0, 20, integer=True),
     default=4,
     help="Repeat cuts of the nominal program under other seeds: the non-repeatable floor "
     "and the cut's noise (0 or 1: neither).",
@@ -104,6 +108,7 @@ def simulate(part, cell_file, world_file, out_dir):
     default=None,
 )
 @out_option(Path("out"), "Files go to OUT/<part name>/loop/.")
+@interruptible()
 def loop(part, cell_file, world_file, iterations, floor_runs, ilc, model_file, out_dir):
     """Closed loop in simulation: cut, probe, align, decompose, compensate, cut again."""
     p = load_part(part)
@@ -113,7 +118,7 @@ def loop(part, cell_file, world_file, iterations, floor_runs, ilc, model_file, o
         world_file,
         iterations,
         floor_runs,
-        out_dir / p.name / "loop",
+        out_dir / p.file_name / "loop",
         ilc=ilc,
         model_file=model_file,
     )
@@ -125,10 +130,9 @@ def run_loop(
     """The closed loop of ``p``, its files in ``out`` and its table on the screen."""
     from compensation.model import load_model
     from compensation.sim import closed_loop, load_world, write_loop
-    from robotprog.cell import load_cell
-    from robotprog.ik import IKError
+    from robotprog.ik import IKError, load_cell_for_part
 
-    cell = load_cell(cell_file)
+    cell = load_cell_for_part(cell_file, p)
     world = load_world(world_file, p)
     model = None if model_file is None else load_model(model_file)
     program_fn = None
@@ -238,10 +242,12 @@ def demo(out_dir: Path, part: Path | None) -> None:
     print_part_report(part_report(p, out_dir))
     click.echo("")
     tp = plan_quietly(p)
-    toolpath_report(tp, write_tool_path(tp, out_dir / p.name))
+    toolpath_report(tp, write_tool_path(tp, out_dir / p.file_name))
     click.echo("")
-    write_program(p, DEMO_CELL, tp.cl, out_dir / p.name)
+    write_program(p, DEMO_CELL, tp.cl, out_dir / p.file_name)
     click.echo("")
-    run_loop(p, DEMO_CELL, DEFAULT_WORLD, 2, 4, out_dir / p.name / "loop", model_file=DEMO_MODEL)
+    run_loop(
+        p, DEMO_CELL, DEFAULT_WORLD, 2, 4, out_dir / p.file_name / "loop", model_file=DEMO_MODEL
+    )
     click.echo("")
-    demo_diagnosis(p, DEMO_CELL, DEMO_DIAGNOSIS_WORLD, out_dir / p.name / "diagnosis")
+    demo_diagnosis(p, DEMO_CELL, DEMO_DIAGNOSIS_WORLD, out_dir / p.file_name / "diagnosis")

@@ -26,6 +26,7 @@ from cam.errors import InputFileError
 from compensation.cli.base import shown
 from compensation.cli.options import (
     DEFAULT_WORLD,
+    Quantity,
     cell_option,
     out_option,
     part_argument,
@@ -185,13 +186,13 @@ def _write_track(res, out: Path, p, cell, world, mode: str, gain: float, settle:
 @setting("--mode", type=click.Choice(["3dof", "6dof"]), default="6dof")
 @setting(
     "--gain",
-    type=click.FloatRange(min=0.0, max=20.0),
+    type=Quantity("1/s", 0.0, 20.0),
     default=4.0,
     help="Integral gain K_INT, 1/s (the paper: 1 to 6).",
 )
 @setting(
     "--settle",
-    type=click.FloatRange(min=0.0),
+    type=Quantity("s", 0.0, 1e5),
     default=1.0,
     help="Seconds left out at the start of the statistics (the loop's settling).",
 )
@@ -202,13 +203,12 @@ def track(part, cell_file, world_file, mode, gain, settle, out_dir):
     from cam.part import load_part
     from compensation.cli.parts import plan_quietly
     from compensation.sim import load_world
-    from robotprog.cell import load_cell
-    from robotprog.ik import IKError
+    from robotprog.ik import IKError, load_cell_for_part
     from robotprog.program import NOMINAL_CHECK_GRID, path_program
 
     world_file = world_file or DEFAULT_WORLD
     p = load_part(part)
-    cell = load_cell(cell_file)
+    cell = load_cell_for_part(cell_file, p)
     world = load_world(world_file, p)
     cl = plan_quietly(p, check_grid=NOMINAL_CHECK_GRID).cl
     try:
@@ -221,7 +221,7 @@ def track(part, cell_file, world_file, mode, gain, settle, out_dir):
         res = track_scenario(p, cell, world, prog, mode, gain, settle)
     except ValueError as exc:  # an effect or a correction that cannot act in this cell
         raise InputFileError(world_file, "", str(exc)) from None
-    out = out_dir / p.name / "track"
+    out = out_dir / p.file_name / "track"
     files, krl = _write_track(res, out, p, cell, world, mode, gain, settle)
     _print_track(res, p, cell, world, mode, gain, settle, prog.t[-1])
     for f in files:

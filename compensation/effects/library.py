@@ -185,7 +185,7 @@ class JointCompliance(Effect):
         if ctx.wrench is None:
             raise ValueError("JointCompliance needs the cutting wrench (ctx.wrench)")
         cell, robot = ctx.cell, ctx.cell.robot
-        J = np.array([robot.jacobian(q) for q in ctx.q])  # (N, 6, n) flange, base frame
+        J = robot.jacobians(ctx.q)  # (N, 6, n) flange, base frame
         T_bf = robot.fk_many(ctx.q)
         T_base_world = se3.invert(cell.T_world_base)
         if cell.setup == "robot_holds_spindle":

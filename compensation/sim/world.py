@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import copy
 import inspect
+import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from scipy.spatial.transform import Rotation
-
-from cam import se3
 from cam.errors import InputFileError, check_header, line_of_key, read_toml
+from cam.limits import BYTES_PER_DEXEL, BYTES_PER_PROBE_POINT, check_size
 from cam.part import Part
 from compensation.effects import EFFECTS, Effect
 from metrology.tracker import Tracker
@@ -25,6 +24,76 @@ __all__ = ["WORLD_SCHEMA", "World", "WorldEffect", "load_world", "reseeded"]
 
 WORLD_SCHEMA = "robomill-world"
 _BY_NAME = {cls.__name__: cls for cls in EFFECTS}
+
+# (lower, upper, unit, lower open, upper open, whole number) of every numeric field other
+# than an effect's parameters (those are bounded by the effect's declaration).
+_INF = math.inf
+_TRACKER = {
+    "outlier_rate": (0.0, 1.0, "(fraction)", False, True, False),
+    "probe_radius": (0.0, 100.0, "mm", False, False, False),
+    "probe_accuracy": (0.0, 10.0, "mm", False, False, False),
+    "dt": (1e-3, 1e5, "s", False, False, False),  # a probing takes at least a millisecond
+}
+_SAMPLING = {  # key: (range..., default)
+    "n_u": ((2, _INF, "points", False, True, True), 25),
+    "n_v": ((2, _INF, "points", False, True, True), 7),
+    "datum_points": ((3, _INF, "points per datum plane", False, True, True), 6),
+    "dexels_u": ((2, _INF, "dexels", False, True, True), 200),
+    "dexels_v": ((2, _INF, "dexels", False, True, True), 30),
+}
+_SETTINGS = {  # an effect's constructor settings (not fitted parameters)
+    "seed": (0, _INF, "(seed)", False, True, True),
+    "scatter": (0.0, 1.0, "(fraction)", False, False, False),
+    "corr_time": (0.0, 1e5, "s", True, False, False),
+    "pivot": (0.0, 1e4, "mm", True, False, False),
+    "diameter_ratio": (0.0, 1.0, "(fraction)", True, False, False),
+}
+
+
+def _number(path: Path, text: str, table: str, key: str, value, spec, index: int = 0):
+    """``value`` of ``table.key`` checked against ``spec`` (see :data:`_TRACKER`): a finite
+    number (whole for counts) in range, else InputFileError naming the field, the range,
+    the unit and the line. ``table`` "effect" uses the ``index``-th ``[[effect]]``."""
+    lo, hi, unit, lo_open, hi_open, whole = spec
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    ok = ok and math.isfinite(value) and (not whole or value == int(value))
+    ok = (
+        ok and (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
+    )
+    if not ok:
+        kind = "a whole number" if whole else "a finite number"
+        left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+        field = f"effect[{index}].{key}" if table == "effect" else f"{table}.{key}"
+        raise InputFileError(
+            path,
+            field,
+            f"needs {kind} in {left}{lo:g}, {hi:g}{right} {unit}, got {value!r}",
+            line_of_key(text, table, key, index),
+        )
+    return int(value) if whole else float(value)
+
+
+def _table(path: Path, text: str, data: dict, name: str, allowed) -> dict:
+    """The required table ``[name]`` with only ``allowed`` keys, else InputFileError
+    (a file without it is said to end at its last line: a truncated file, most often)."""
+    t = data.get(name)
+    if t is None:
+        last = len(text.splitlines()) or None
+        raise InputFileError(
+            path, name, f"missing table [{name}] (the file ends at line {last})", last
+        )
+    if not isinstance(t, dict):
+        line = line_of_key(text, "", name) or line_of_key(text, name, None)
+        raise InputFileError(path, name, f"[{name}] must be a table", line)
+    for key in t:
+        if key not in allowed:
+            raise InputFileError(
+                path,
+                f"{name}.{key}",
+                f"unknown key (allowed: {', '.join(allowed)})",
+                line_of_key(text, name, key),
+            )
+    return t
 
 
 @dataclass(frozen=True)
@@ -48,7 +117,14 @@ class World:
     path: Path | None = None
 
 
-def _effect(path: Path, text: str, index: int, table: dict, seed: int, part: Part) -> WorldEffect:
+def _effect(path: Path, text: str, index: int, table, seed: int, part: Part) -> WorldEffect:
+    if not isinstance(table, dict):
+        raise InputFileError(
+            path,
+            f"effect[{index}]",
+            "must be a table ([[effect]])",
+            line_of_key(text, "", "effect"),
+        )
     kind = table.get("type")
     if kind not in _BY_NAME:
         raise InputFileError(
@@ -58,6 +134,33 @@ def _effect(path: Path, text: str, index: int, table: dict, seed: int, part: Par
             line_of_key(text, "effect", "type", index),
         )
     cls = _BY_NAME[kind]
+    params = {p.name: p for p in cls.params}
+    settings = [
+        k
+        for k, p in inspect.signature(cls.__init__).parameters.items()
+        if k != "self" and p.kind is not p.VAR_KEYWORD
+    ]
+    allowed = ("type", "hidden", *params, *settings)
+    for key, value in table.items():
+        line = line_of_key(text, "effect", key, index)
+        if key not in allowed:
+            raise InputFileError(
+                path,
+                f"effect[{index}].{key}",
+                f"unknown key for {kind} (allowed: {', '.join(allowed)})",
+                line,
+            )
+        if key == "hidden" and not isinstance(value, bool):
+            raise InputFileError(
+                path, f"effect[{index}].hidden", f"must be true or false, got {value!r}", line
+            )
+        if key in params:
+            p = params[key]
+            _number(
+                path, text, "effect", key, value, (*p.bounds, p.unit, False, False, False), index
+            )
+        elif key in _SETTINGS:
+            _number(path, text, "effect", key, value, _SETTINGS[key], index)
     kwargs = {k: v for k, v in table.items() if k not in ("type", "hidden")}
     if "seed" in inspect.signature(cls.__init__).parameters and "seed" not in kwargs:
         kwargs["seed"] = seed * 1000 + index  # a stream of its own for every random effect
@@ -71,7 +174,7 @@ def _effect(path: Path, text: str, index: int, table: dict, seed: int, part: Par
         raise InputFileError(
             path, f"effect[{index}]", str(exc), line_of_key(text, "effect", None, index)
         ) from None
-    for p in cls.params:
+    for p in cls.params:  # the values taken from the part's material, too
         v = eff.values.get(p.name, p.default)
         if not p.bounds[0] <= v <= p.bounds[1]:
             raise InputFileError(
@@ -90,6 +193,9 @@ def load_world(path: str | Path, part: Part) -> World:
     text, data = read_toml(path)
     allowed = {"format", "version", "name", "description", "seed", "effect", "tracker", "sampling"}
     check_header(path, text, data, WORLD_SCHEMA, allowed)
+    for key in ("name", "description"):
+        if key in data and not isinstance(data[key], str):
+            raise InputFileError(path, key, "must be a string", line_of_key(text, "", key))
     seed = data.get("seed")
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise InputFileError(
@@ -98,28 +204,44 @@ def load_world(path: str | Path, part: Part) -> World:
             "needs a whole number >= 0 (seeds all noise)",
             line_of_key(text, "", "seed"),
         )
-    effects = tuple(
-        _effect(path, text, i, t, seed, part) for i, t in enumerate(data.get("effect", []))
-    )
-    extras = ("outlier_rate", "probe_radius", "probe_accuracy", "dt")
-    tr = data.get("tracker")
-    T = (
-        read_pose(path, text, data, "tracker", extras)
-        if tr is not None
-        else se3.from_rotation_translation(
-            Rotation.from_euler("z", 135, degrees=True).as_matrix(), [2500.0, -1500.0, 400.0]
+    effect_list = data.get("effect", [])
+    if not isinstance(effect_list, list):
+        raise InputFileError(
+            path, "effect", "must be [[effect]] tables", line_of_key(text, "", "effect")
         )
+    effects = tuple(_effect(path, text, i, t, seed, part) for i, t in enumerate(effect_list))
+    tr = _table(path, text, data, "tracker", ("xyz", "rpy_deg", *_TRACKER))
+    T = read_pose(path, text, data, "tracker", tuple(_TRACKER))
+    extra = {k: _number(path, text, "tracker", k, tr[k], _TRACKER[k]) for k in _TRACKER if k in tr}
+    s = _table(path, text, data, "sampling", tuple(_SAMPLING))
+    n = {
+        k: _number(path, text, "sampling", k, s[k], spec) if k in s else default
+        for k, (spec, default) in _SAMPLING.items()
+    }
+    # Sizes set by the file, refused before any work (a plan of 1e9 points, say).
+    for keys, per, what in (
+        (("n_u", "n_v"), BYTES_PER_PROBE_POINT, "probing plan"),
+        (("dexels_u", "dexels_v"), BYTES_PER_DEXEL, "dexel grid"),
+    ):
+        a, b = (n[k] for k in keys)
+        key = keys[0] if a >= b else keys[1]
+        line = line_of_key(text, "sampling", key) or line_of_key(text, "sampling", None)
+        check_size(a * b * per, f"a {a} x {b} {what}", path, f"sampling.{key}", line)
+    check_size(
+        3 * n["datum_points"] * BYTES_PER_PROBE_POINT,
+        f"{n['datum_points']} points on each of 3 datum planes",
+        path,
+        "sampling.datum_points",
+        line_of_key(text, "sampling", "datum_points") or line_of_key(text, "sampling", None),
     )
-    extra = {k: float(tr[k]) for k in extras if tr and k in tr}
-    s = data.get("sampling", {})
     return World(
         name=str(data.get("name", path.stem)),
         effects=effects,
         seed=seed,
         tracker=Tracker(T, **extra),
-        plan=(int(s.get("n_u", 25)), int(s.get("n_v", 7))),
-        datum_points=int(s.get("datum_points", 6)),
-        dexels=(int(s.get("dexels_u", 200)), int(s.get("dexels_v", 30))),
+        plan=(n["n_u"], n["n_v"]),
+        datum_points=n["datum_points"],
+        dexels=(n["dexels_u"], n["dexels_v"]),
         path=path,
     )
 

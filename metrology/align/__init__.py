@@ -15,7 +15,9 @@ normal.
 One module per step: :mod:`~metrology.align.coarse` (planes, datum frame, rigid fit of
 reference points), :mod:`~metrology.align.probe` (probe-radius compensation),
 :mod:`~metrology.align.fine` (point-to-surface least squares over SE(3), its twist
-coordinates and covariance), :mod:`~metrology.align.pipeline` (coarse then fine) and
+coordinates and covariance), :mod:`~metrology.align.fit` (does the measurement fit its
+part: scale, datum angles, distances), :mod:`~metrology.align.pipeline` (coarse, the fit
+check, then fine) and
 :mod:`~metrology.align.status` (the outcome shared by all). The reasoning behind the
 methods: ``docs/methods/alignment.md``.
 """
@@ -30,7 +32,16 @@ from metrology.align.coarse import (
     fit_plane,
     rigid_fit,
 )
-from metrology.align.fine import DOF_NAMES, AlignmentResult, fine_align, free_dofs, robust_sigma
+from metrology.align.fine import (
+    DOF_NAMES,
+    SUBSET_POINTS,
+    AlignmentResult,
+    fine_align,
+    free_dofs,
+    robust_sigma,
+    spread_subset,
+)
+from metrology.align.fit import FitCheck, MisfitError, check_fit, check_scale, fit_threshold
 from metrology.align.pipeline import align
 from metrology.align.probe import compensate_probe, surface_residuals
 from metrology.align.status import Status
@@ -38,19 +49,26 @@ from metrology.align.status import Status
 __all__ = [
     "DOF_NAMES",
     "ROLES",
+    "SUBSET_POINTS",
     "AlignmentResult",
     "CoarseAlignment",
     "DatumFit",
+    "FitCheck",
+    "MisfitError",
     "PlaneFit",
     "Status",
     "align",
+    "check_fit",
+    "check_scale",
     "coarse_align_datums",
     "coarse_align_references",
     "compensate_probe",
     "fine_align",
     "fit_plane",
+    "fit_threshold",
     "free_dofs",
     "rigid_fit",
     "robust_sigma",
+    "spread_subset",
     "surface_residuals",
 ]

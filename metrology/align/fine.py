@@ -22,7 +22,7 @@ slides onto itself (a cylinder turning about or moving along its axis).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg
@@ -34,9 +34,21 @@ from cam.surface import Surface
 from metrology.align.coarse import CoarseAlignment
 from metrology.align.status import Status
 
-__all__ = ["DOF_NAMES", "AlignmentResult", "fine_align", "free_dofs", "robust_sigma"]
+__all__ = [
+    "DOF_NAMES",
+    "SUBSET_POINTS",
+    "AlignmentResult",
+    "fine_align",
+    "free_dofs",
+    "robust_sigma",
+    "spread_subset",
+]
 
 DOF_NAMES = ("tx", "ty", "tz", "rx", "ry", "rz")
+# Above this many points the solve iterates on a spread subset of this size first and
+# finishes on all points (docs/methods/alignment.md, "Large point sets").
+SUBSET_POINTS = 50_000
+FINISH_XTOL = 1e-4  # mm: the finish on all points stops at steps below 0.1 um
 _FTOL = 1e-10  # relative cost decrease below which a solve has converged
 _MAD_TO_SIGMA = 1.482602218505602  # 1 / Phi^-1(3/4): MAD of a normal distribution -> sigma
 
@@ -110,6 +122,28 @@ def robust_sigma(residuals: np.ndarray) -> float:
     if r.size == 0:
         return float("nan")
     return float(_MAD_TO_SIGMA * np.median(np.abs(r - np.median(r))))
+
+
+def spread_subset(X: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
+    """Sorted indices of ``size`` of the points X (n, 3), spread evenly over them: the
+    points are binned on a grid of about size / 4 cells over their two principal axes
+    (a scanned surface is a sheet), ordered cell by cell in a seeded random order within
+    each cell, and every (n / size)-th is taken, so each cell gives its share. All of them
+    (``arange(n)``) when n <= size."""
+    n = len(X)
+    if n <= size:
+        return np.arange(n)
+    Y = X - X.mean(axis=0)
+    _, _, Vt = np.linalg.svd(Y[:: max(1, n // 100_000)], full_matrices=False)
+    A = Y @ Vt[:2].T  # (n, 2) coordinates in the sheet's plane
+    g = int(np.ceil(np.sqrt(size / 4)))
+    lo, span = A.min(axis=0), np.maximum(np.ptp(A, axis=0), 1e-300)
+    cell = np.minimum((g * (A - lo) / span).astype(np.int64), g - 1)
+    rng = np.random.default_rng(seed)
+    key = (cell[:, 0] * g + cell[:, 1]) + rng.random(n)
+    order = np.argsort(key, kind="stable")
+    picks = (rng.random() + np.arange(size)) * (n / size)
+    return np.sort(order[np.minimum(picks.astype(np.int64), n - 1)])
 
 
 def _evaluate(surface, X, T, radius, near=None) -> tuple[FootPoints, np.ndarray]:
@@ -338,16 +372,27 @@ class _Rounds:
     history: list[float]
 
 
-def _solve_rounds(surface, X, T0, start, radius, E, opts) -> _Rounds:
+def _outliers(res: np.ndarray, reject: float | None) -> np.ndarray:
+    """(n,) bool: residuals (n,) mm more than ``reject`` robust sigmas from their median."""
+    if reject is None:
+        return np.zeros(res.size, bool)
+    s = max(robust_sigma(res), 1e-6)
+    return np.isfinite(res) & (np.abs(res - np.nanmedian(res)) > reject * s)
+
+
+def _solve_rounds(surface, X, T0, start, radius, E, opts, screened=False) -> _Rounds:
     """Solve, then update the point set (foot points that reached or left an edge,
     outliers) and the Huber scale, until they settle. Points that make the set cycle (on
     and off an edge) are left out for good. ``start`` : (fp, res) at T0; ``opts`` : loss,
-    huber_delta, huber_k, reject, max_iter, max_rounds, xtol of fine_align."""
+    huber_delta, huber_k, reject, max_iter, max_rounds, xtol of fine_align; ``screened``:
+    the first solve leaves out the outliers at T0 already (T0 a converged fit's pose)."""
     loss, huber_delta, huber_k, reject, max_iter, max_rounds, xtol = opts
     fp, res = start
     n = len(X)
     T, rejected, banned = T0, np.zeros(n, bool), np.zeros(n, bool)
-    use = np.isfinite(res)
+    if screened:
+        rejected = _outliers(res, reject)
+    use = np.isfinite(res) & ~rejected
     iterations, history, rounds, settled, delta = 0, [], 0, False, huber_delta
     seen: set[bytes] = set()
     solve = None
@@ -363,8 +408,7 @@ def _solve_rounds(surface, X, T0, start, radius, E, opts) -> _Rounds:
             break
         valid = np.isfinite(res)
         if reject is not None:
-            s = max(robust_sigma(res), 1e-6)
-            rejected = valid & (np.abs(res - np.nanmedian(res)) > reject * s)
+            rejected = _outliers(res, reject)
         new_use = valid & ~rejected & ~banned
         seen.add(use.tobytes())
         if not np.array_equal(new_use, use) and new_use.tobytes() in seen:
@@ -379,6 +423,17 @@ def _solve_rounds(surface, X, T0, start, radius, E, opts) -> _Rounds:
             break
     used = use if settled else np.isfinite(res) & ~rejected & ~banned
     return _Rounds(solve, T, fp, res, used, rejected, settled, delta, iterations, rounds, history)
+
+
+def _subset_rounds(surface, X, T0, radius, E, opts, size, need) -> _Rounds | None:
+    """The solves of fine_align on ``spread_subset(X, size)`` from T0, or None when they
+    fail (too few points with a distance, a singular step): then all points go from T0."""
+    sub = spread_subset(X, size)
+    fp, res = _evaluate(surface, X[sub], T0, radius)
+    if np.isfinite(res).sum() < need:
+        return None
+    fit = _solve_rounds(surface, X[sub], T0, (fp, res), radius, E, opts)
+    return None if fit.solve.failure or fit.used.sum() < need else fit
 
 
 @dataclass(frozen=True, eq=False)
@@ -484,6 +539,7 @@ def fine_align(
     xtol: float = 1e-8,
     min_points: int = 6,
     min_fraction: float = 1e-7,
+    subset: int | None = SUBSET_POINTS,
 ) -> AlignmentResult:
     """Minimise sum_i rho(d(T c_i, S) - r) over T in SE(3), from ``T_part_tracker``.
 
@@ -500,7 +556,10 @@ def fine_align(
     per solve; xtol : stop when a step moves no point by more than this, mm; min_points :
     fewest usable points (at least the number of free coordinates + 1); min_fraction :
     a free direction whose motion the distances see less than this fraction of (see the
-    module docstring) makes the result PARTIAL.
+    module docstring) makes the result PARTIAL; subset : above this many points the solve
+    runs on :func:`spread_subset` of that size first, then finishes on all points (outliers
+    at the subset's pose left out from the start, steps below ``FINISH_XTOL`` ending it);
+    None always uses all points. The result is of all points either way.
 
     Linearised with the rigid-motion derivative of the signed distance, rows
     [n_q, q x n_q] (first order: d moves by n_q . v + (q x n_q) . w), solved by damped
@@ -518,12 +577,26 @@ def fine_align(
     head = (labels, T0, free)
     if n == 0 or not np.isfinite(X).all():
         raise ValueError("centres must be a non-empty array of finite coordinates")
-    fp0, res0 = _evaluate(surface, X, T0, probe_radius)
+    if subset is not None and not (int(subset) == subset and subset >= need):
+        raise ValueError(f"subset must be a whole number of at least {need} points, got {subset}")
+    opts = (loss, huber_delta, huber_k, reject, max_iter, max_rounds, xtol)
+    T_eval, first, note = T0, None, ""
+    if subset is not None and n > subset:
+        # Iterate on a spread subset, then finish on all points from its pose (a rigid fit
+        # of 6 parameters needs no million points per iteration).
+        first = _subset_rounds(surface, X, T0, probe_radius, E, opts, int(subset), need)
+        if first is not None:
+            T_eval = first.T
+            note = (
+                f"; the first {first.iterations} iterations on a spread subset of {subset} "
+                f"of the {n} points"
+            )
+    fp0, res0 = _evaluate(surface, X, T_eval, probe_radius)
     valid = np.isfinite(res0)
     if valid.sum() < need:
         return _result(
             head,
-            T0,
+            T_eval,
             res0,
             valid,
             np.zeros(n, bool),
@@ -532,15 +605,24 @@ def fine_align(
             f"({int((~valid).sum())} with the foot point on the surface boundary); "
             f"{need} are needed for {k} free coordinates",
         )
-    opts = (loss, huber_delta, huber_k, reject, max_iter, max_rounds, xtol)
-    fit = _solve_rounds(surface, X, T0, (fp0, res0), probe_radius, E, opts)
+    if first is None:
+        fit = _solve_rounds(surface, X, T0, (fp0, res0), probe_radius, E, opts)
+    else:
+        finish = (*opts[:-1], max(xtol, FINISH_XTOL))
+        fit = _solve_rounds(surface, X, T_eval, (fp0, res0), probe_radius, E, finish, True)
+        fit = replace(
+            fit,
+            iterations=first.iterations + fit.iterations,
+            rounds=first.rounds + fit.rounds,
+            history=first.history + fit.history,
+        )
     m, rejected = int(fit.used.sum()), fit.rejected
     extra = dict(iterations=fit.iterations, rounds=fit.rounds, history=readonly(fit.history))
     if fit.solve.failure or m < need:
         why = fit.solve.failure or "too few points left"
         return _result(
             head,
-            T0,
+            T_eval,
             res0,
             np.isfinite(res0) & ~rejected,
             rejected,
@@ -552,6 +634,7 @@ def fine_align(
         )
     unc = _uncertainty(fit, E, free, loss)
     message, partial = _message(fit, unc, (max_iter, max_rounds, min_fraction))
+    message += note
     return _result(
         head,
         fit.T,
