@@ -85,6 +85,8 @@ stamp="$venv/.robomill-installed"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "robomill set-up: installing robomill and its test extras into $venv"
   "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip
-  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e '.[test]'
+  # --no-compile: Python compiles what is imported on first use; compiling every module of
+  # every wheel up front took 35 of the 80 s of this install.
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-compile -e '.[test]'
   touch "$stamp"
 fi
