@@ -39,8 +39,6 @@ after import (converted), ``t`` in s, ``probe_radius`` in mm.
 from __future__ import annotations
 
 import contextlib
-import csv
-import gc
 import io
 import math
 import os
@@ -54,6 +52,13 @@ import numpy as np
 
 from cam.errors import InputFileError
 from metrology.points import COORDINATE_LIMIT_MM, POINTS_HEADER, PointSet
+from metrology.rows import (
+    FEATURE_REFERENCE,
+    FEATURE_SURFACE,
+    check_feature,
+    parse_rows,
+    split_row,
+)
 
 __all__ = [
     "COLUMN_KEYS",
@@ -66,8 +71,6 @@ __all__ = [
     "load_points",
 ]
 
-FEATURE_SURFACE = "surface"
-FEATURE_REFERENCE = "reference"
 UNITS = {"mm": 1.0, "m": 1000.0, "in": 25.4}  # factor to mm
 _UNIT_ALIASES = {"mm": "mm", "m": "m", "in": "in", "inch": "in", "inches": "in", '"': "in"}
 # Length units a user might write that robomill does not convert: refused, not guessed.
@@ -87,30 +90,6 @@ _AUTO_NAMES = {
     "t": ("t", "time"),
 }
 _UNIT_TAG = re.compile(r"[\[(]\s*([^\])]*?)\s*[\])]\s*$")
-_DATUM_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
-
-
-def check_feature(feature: str, datums: Sequence[str] | None = None) -> str | None:
-    """Why ``feature`` is not a known feature name, or None when it is.
-
-    Known: ``surface``, ``reference`` and ``datum_<name>``; with ``datums`` (the part's
-    datum plane names) only those names.
-    """
-    if feature in (FEATURE_SURFACE, FEATURE_REFERENCE):
-        return None
-    if feature.startswith("datum_"):
-        name = feature.removeprefix("datum_")
-        if datums is not None:
-            if name in datums:
-                return None
-            known = ", ".join(f"datum_{d}" for d in datums)
-            return f"unknown datum {feature!r} (the part's datum planes: {known})"
-        if _DATUM_NAME.match(name):
-            return None
-    known = "surface, reference, " + (
-        ", ".join(f"datum_{d}" for d in datums) if datums is not None else "datum_<name>"
-    )
-    return f"unknown feature {feature!r} (known: {known})"
 
 
 def load_points(
@@ -188,12 +167,6 @@ def _unit(path: Path, field: str, name: str, line: int | None) -> str:
             path, field, f"units must be mm, m or in (converted to mm), got {name!r}", line
         )
     return key
-
-
-def _split(line: str, delimiter: str | None) -> list[str]:
-    if delimiter is None:
-        return [c.strip().strip('"') for c in line.split()]
-    return [c.strip() for c in next(csv.reader([line], delimiter=delimiter))]
 
 
 def _sniff(header: str) -> str | None:
@@ -321,7 +294,7 @@ def _read_table(path, columns, unit, delimiter, probe_radius, decimal, datums):
         raise InputFileError(path, "delimiter", f"must be one of {known}; got {delimiter!r}")
     if delim == "," and decimal == ",":
         raise InputFileError(path, "decimal", "a decimal comma needs another delimiter")
-    header = _split(lines[header_no], delim)
+    header = split_row(lines[header_no], delim)
 
     if native:
         if header[:5] != ["label", "feature", "x", "y", "z"] or header[5:] not in ([], ["t"]):
@@ -356,7 +329,7 @@ def _read_table(path, columns, unit, delimiter, probe_radius, decimal, datums):
 
     rows = list(enumerate(lines[header_no + 1 :], start=header_no + 2))  # 1-based numbers
     rows = [(no, s) for no, s in rows if s.strip() and not s.lstrip().startswith("#")]
-    labels, features, xyz, ts, line_of = _parse_rows(
+    labels, features, xyz, ts, line_of = parse_rows(
         path, rows, delim, header, cols, decimal, datums
     )
     return (
@@ -429,139 +402,6 @@ def _resolve_radius(path, probe_radius, meta, required) -> float:
             )
         return 0.0
     return float(probe_radius)
-
-
-def _number(cell: str, decimal: str) -> float:
-    return float(cell.replace(",", ".") if decimal == "," else cell)
-
-
-def _parse_columns(rows, delim, header, cols, decimal, datums):
-    """What :func:`_parse_rows` returns, column by column (a 1e6-row file in seconds, not a
-    minute), or None when any row needs the row loop: quotes, a wrong count, a bad or
-    non-finite number, an empty or repeated label, an unknown feature."""
-    if any('"' in s for _, s in rows):
-        return None
-    split = [s.split(delim) for _, s in rows]
-    if any(len(c) != len(header) for c in split):
-        return None
-    columns = list(zip(*split, strict=True)) if split else [()] * len(header)
-
-    def numbers(col, empty_nan=False):
-        # numpy's str -> float cast parses as float() does (whitespace, "1_0", "inf").
-        cells = np.array(col, dtype=str)
-        if decimal == ",":
-            cells = np.char.replace(cells, ",", ".")
-        if empty_nan:
-            cells = np.char.strip(cells)
-            cells[cells == ""] = "nan"
-        return cells.astype(float)
-
-    try:
-        xyz = np.column_stack([numbers(columns[cols[k]]) for k in "xyz"]).reshape(-1, 3)
-        t = numbers(columns[cols["t"]], True) if "t" in cols else np.full(len(rows), math.nan)
-    except ValueError:
-        return None
-    if not np.isfinite(xyz).all() or np.isinf(t).any():
-        return None
-    if "label" in cols:
-        labels = [c.strip() for c in columns[cols["label"]]]
-        if "" in labels or len(set(labels)) != len(labels):
-            return None
-    else:
-        labels = [f"P{i:06d}" for i in range(1, len(rows) + 1)]
-    if "feature" in cols:
-        features = [c.strip() or FEATURE_SURFACE for c in columns[cols["feature"]]]
-    else:
-        features = [FEATURE_SURFACE] * len(rows)
-    if any(check_feature(f, datums) for f in set(features)):
-        return None
-    return labels, features, xyz, t, [no for no, _ in rows]
-
-
-def _parse_rows(path, rows, delim, header, cols, decimal, datums):
-    """Labels, features, xyz, t and line numbers of the data rows; InputFileError at the
-    first bad row."""
-    gc_was_on = gc.isenabled()
-    gc.disable()  # millions of row lists, none cyclic: the collector's passes cost 5x the parse
-    try:
-        fast = _parse_columns(rows, delim, header, cols, decimal, datums)
-    finally:
-        if gc_was_on:
-            gc.enable()
-    if fast is not None:
-        return fast
-    n_cols = len(header)
-    ix, iy, iz = cols["x"], cols["y"], cols["z"]
-    il, ifeat, it = cols.get("label"), cols.get("feature"), cols.get("t")
-    labels, features, xyz, ts, line_of = [], [], [], [], []
-    seen: dict[str, int] = {}
-    valid_features: dict[str, None] = {}
-    cells_of = (
-        (lambda s: [c.strip().strip('"') for c in s.split()])
-        if delim is None
-        else (lambda s: [c.strip() for c in s.split(delim)])
-    )
-    for no, s in rows:
-        cells = _split(s, delim) if '"' in s else cells_of(s)
-        if len(cells) != n_cols:
-            raise InputFileError(
-                path, "", f"expected {n_cols} values ({', '.join(header)}), got {len(cells)}", no
-            )
-        try:
-            p = (
-                _number(cells[ix], decimal),
-                _number(cells[iy], decimal),
-                _number(cells[iz], decimal),
-            )
-        except ValueError:
-            bad = next(c for c in (cells[ix], cells[iy], cells[iz]) if not _is_number(c, decimal))
-            hint = " (decimal comma? pass decimal=',')" if re.fullmatch(r"-?\d+,\d+", bad) else ""
-            raise InputFileError(
-                path, "", f"coordinate {bad!r} is not a number{hint}", no
-            ) from None
-        if not all(map(math.isfinite, p)):
-            raise InputFileError(path, "", "NaN or infinity in the coordinates", no)
-        t = math.nan
-        if it is not None and cells[it]:
-            try:
-                t = _number(cells[it], decimal)
-            except ValueError:
-                raise InputFileError(path, "t", f"time {cells[it]!r} is not a number", no) from None
-            if not math.isfinite(t):
-                raise InputFileError(
-                    path, "t", "time must be finite (leave it empty if unknown)", no
-                )
-        if il is not None:
-            label = cells[il]
-            if not label:
-                raise InputFileError(path, "label", "empty label", no)
-            if label in seen:
-                raise InputFileError(
-                    path, "label", f"duplicate label {label!r} (first on line {seen[label]})", no
-                )
-        else:
-            label = f"P{len(labels) + 1:06d}"
-        seen[label] = no
-        feature = cells[ifeat] if ifeat is not None and cells[ifeat] else FEATURE_SURFACE
-        if feature not in valid_features:
-            problem = check_feature(feature, datums)
-            if problem:
-                raise InputFileError(path, "feature", problem, no)
-            valid_features[feature] = None
-        labels.append(label)
-        features.append(feature)
-        xyz.append(p)
-        ts.append(t)
-        line_of.append(no)
-    return labels, features, xyz, ts, line_of
-
-
-def _is_number(cell: str, decimal: str) -> bool:
-    try:
-        _number(cell, decimal)
-    except ValueError:
-        return False
-    return True
 
 
 # --- dense scans through Open3D ---------------------------------------------------------

@@ -522,6 +522,22 @@ def _message(fit: _Rounds, unc: _Uncertainty, limits: tuple) -> tuple[str, bool]
     return "; ".join([*reasons, summary]), bool(reasons)
 
 
+def _finish(surface, X, first, T_eval, start, probe_radius, E, opts):
+    """The solve on all points from ``T_eval``: the whole solve without a subset stage
+    (``first`` None), else its finish (steps below ``FINISH_XTOL`` end it), with the
+    subset's iterations counted in."""
+    if first is None:
+        return _solve_rounds(surface, X, T_eval, start, probe_radius, E, opts)
+    finish = (*opts[:-1], max(opts[-1], FINISH_XTOL))
+    fit = _solve_rounds(surface, X, T_eval, start, probe_radius, E, finish, True)
+    return replace(
+        fit,
+        iterations=first.iterations + fit.iterations,
+        rounds=first.rounds + fit.rounds,
+        history=first.history + fit.history,
+    )
+
+
 def fine_align(
     surface: Surface,
     centres: np.ndarray,
@@ -580,17 +596,16 @@ def fine_align(
     if subset is not None and not (int(subset) == subset and subset >= need):
         raise ValueError(f"subset must be a whole number of at least {need} points, got {subset}")
     opts = (loss, huber_delta, huber_k, reject, max_iter, max_rounds, xtol)
-    T_eval, first, note = T0, None, ""
+    first = None
     if subset is not None and n > subset:
         # Iterate on a spread subset, then finish on all points from its pose (a rigid fit
         # of 6 parameters needs no million points per iteration).
         first = _subset_rounds(surface, X, T0, probe_radius, E, opts, int(subset), need)
-        if first is not None:
-            T_eval = first.T
-            note = (
-                f"; the first {first.iterations} iterations on a spread subset of {subset} "
-                f"of the {n} points"
-            )
+    T_eval, note = T0, ""
+    if first is not None:
+        T_eval = first.T
+        note = f"; the first {first.iterations} iterations on a spread subset of {subset} "
+        note += f"of the {n} points"
     fp0, res0 = _evaluate(surface, X, T_eval, probe_radius)
     valid = np.isfinite(res0)
     if valid.sum() < need:
@@ -605,17 +620,7 @@ def fine_align(
             f"({int((~valid).sum())} with the foot point on the surface boundary); "
             f"{need} are needed for {k} free coordinates",
         )
-    if first is None:
-        fit = _solve_rounds(surface, X, T0, (fp0, res0), probe_radius, E, opts)
-    else:
-        finish = (*opts[:-1], max(xtol, FINISH_XTOL))
-        fit = _solve_rounds(surface, X, T_eval, (fp0, res0), probe_radius, E, finish, True)
-        fit = replace(
-            fit,
-            iterations=first.iterations + fit.iterations,
-            rounds=first.rounds + fit.rounds,
-            history=first.history + fit.history,
-        )
+    fit = _finish(surface, X, first, T_eval, (fp0, res0), probe_radius, E, opts)
     m, rejected = int(fit.used.sum()), fit.rejected
     extra = dict(iterations=fit.iterations, rounds=fit.rounds, history=readonly(fit.history))
     if fit.solve.failure or m < need:
