@@ -81,8 +81,9 @@ def default_cut(tmp_path_factory):
     return cut
 
 
-# Seconds each of the longest test files took in one process on an idle core (one BLAS
-# thread, December 2026). xdist hands out whole files in this order, longest first, so the
+# Seconds each of the longest test files takes, estimated from the test durations of a
+# two-worker run on a loaded machine (2026-12-21, scaled by its slowdown of about 1.6); only
+# their order matters. xdist hands out whole files in this order, longest first, so the
 # longest does not start last (make passes --no-loadscope-reorder: xdist's own order is by
 # test count). Files not listed follow in collection order.
 FILE_SECONDS = {
