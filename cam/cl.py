@@ -65,12 +65,14 @@ class CutterLocations:
 
 
 def closest_on_curve(curve: BSplineCurve, X: np.ndarray, samples: int = 2000) -> np.ndarray:
-    """Parameters (n,) of the points of ``curve`` closest to X : (n, 3): dense sampling,
-    then Newton on (C(s) - x) . C'(s) = 0 inside the domain."""
+    """Parameters (n,) of the points of ``curve`` closest to X : (n, 3): the nearest of
+    ``samples`` dense samples (a k-d tree, not the (n, samples) distance table), then
+    Newton on (C(s) - x) . C'(s) = 0 inside the domain."""
+    from scipy.spatial import cKDTree
+
     lo, hi = curve.domain
     s_grid = np.linspace(lo, hi, samples)
-    C = curve.evaluate(s_grid)
-    s = s_grid[np.argmin(np.linalg.norm(X[:, None, :] - C[None], axis=2), axis=1)]
+    s = s_grid[cKDTree(curve.evaluate(s_grid)).query(np.asarray(X, float))[1]]
     for _ in range(8):
         r = curve.evaluate(s) - X
         d1, d2 = curve.evaluate(s, 1), curve.evaluate(s, 2)

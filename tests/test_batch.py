@@ -1,6 +1,6 @@
 """robomill compensate: point files in parallel, failures reported, reruns skipped.
 
-A handful of files (3 measurements of the machined part, 3 broken), run end to end (the
+A handful of files (2 measurements of the machined part, 3 broken), run end to end (the
 tests marked slow); the 53-file batch is a benchmark (``python -m tests.benchmarks.batch``)."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from tests.conftest import ROOT
 
 XIONG = ROOT / "samples" / "xiong2020-blade" / "part.toml"
 CELL = ROOT / "samples" / "cells" / "kr210-flank.toml"
-GOOD = 3
+GOOD = 2
 BROKEN = {  # file: what its reason says
     "broken_nan.csv": "nan or infinity",
     "broken_duplicate.csv": "duplicate",

@@ -33,7 +33,9 @@ from metrology.points import write_points
 from tests.conftest import CELL, ROOT
 
 XIONG = ROOT / "samples" / "xiong2020-blade" / "part.toml"
-N = 10
+# Four inputs: with 2 jobs and the signal after the second record, both workers are
+# mid-input when it comes, and the rerun has inputs of both kinds to skip and finish.
+N = 4
 LINE = (
     "robomill: interrupted after {k} of {n} inputs; run the same command again to finish the rest"
 )
@@ -295,7 +297,7 @@ def _folders(files) -> set[str]:
 @pytest.mark.slow
 def test_sigterm_stops_every_worker_and_a_rerun_finishes_the_rest(inputs, tmp_path):
     out = tmp_path / "out"
-    run, status, stderr, below = _interrupt(inputs, out, 2, signal.SIGTERM, after=3)
+    run, status, stderr, below = _interrupt(inputs, out, 2, signal.SIGTERM, after=2)
     assert status == 143, stderr
     assert len(below) >= 2  # the workers (and multiprocessing's resource tracker)
     end = time.monotonic() + 5.0
@@ -304,7 +306,8 @@ def test_sigterm_stops_every_worker_and_a_rerun_finishes_the_rest(inputs, tmp_pa
     left = running(below) | run.others()
     run.close()
     assert not left
-    done = _check_interrupted(inputs, out, stderr, after=3)
+    done = _check_interrupted(inputs, out, stderr, after=2)
+    assert len(done) < N  # the workers were mid-input: the rerun has some to finish
     _check_resumed(inputs, out, done)
 
 
