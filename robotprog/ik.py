@@ -13,6 +13,7 @@ Units: mm and rad at this module's boundary (Pinocchio works in m inside).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,16 +72,20 @@ def ik(
     data = robot.data
     target = pin.SE3(T_base_flange[:3, :3], T_base_flange[:3, 3] / 1000.0)
     q = np.array(q0, dtype=float)
+    eye = np.eye(model.nv)
     for it in range(max_iter):
         pin.framesForwardKinematics(model, data, q)
         err_M = data.oMf[fid].actInv(target)
         err = pin.log6(err_M).vector
-        if np.linalg.norm(err[:3]) * 1000 < tol_pos and np.linalg.norm(err[3:]) < tol_rot:
+        # |v| as math.sqrt(v . v): what np.linalg.norm computes, without its overhead (this
+        # loop runs thousands of times per path).
+        v, w = err[:3], err[3:]
+        if math.sqrt(v @ v) * 1000 < tol_pos and math.sqrt(w @ w) < tol_rot:
             return q, True, it
         J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL)
         J = pin.Jlog6(err_M) @ J
         lam = 1e-12 + 1e-4 * min(1.0, float(err @ err))
-        dq = np.linalg.solve(J.T @ J + lam * np.eye(model.nv), J.T @ err)
+        dq = np.linalg.solve(J.T @ J + lam * eye, J.T @ err)
         step = np.max(np.abs(dq))
         q = q + dq * (min(1.0, 0.5 / step) if step > 0 else 1.0)
     pin.framesForwardKinematics(model, data, q)
