@@ -37,6 +37,7 @@ from compensation.effects import (
 )
 from compensation.model import build_effects, load_model
 from compensation.sim import WorldEffect, load_world, simulate
+from metrology.report import measure
 from metrology.tracker import sampling_grid
 from robotprog.cell import load_cell
 from robotprog.program import nominal_program
@@ -312,6 +313,31 @@ def test_runout_found_ranked_first_with_interval_and_explained():
     assert d.explained and d.proposed in ("SpindleRunout", top)
     assert d.regions and d.regions[0]["mean_mm"] < 0  # cut deeper: overcut
     assert "runout" in c.explanation
+
+
+def test_a_large_measurement_is_diagnosed_on_a_spread_subset_that_finds_the_effect(
+    monkeypatch,
+):
+    """Above DIAGNOSE_POINTS valid points the models are compared on a spread subset (here
+    60 of the cut's 175): the arrays hold the subset, the summary and the text count all,
+    the subset covers the surface, and the hidden runout is still ranked first with its
+    true value inside the interval."""
+    import compensation.diagnose.core as core
+    from compensation.diagnose import diagnosis_text
+
+    monkeypatch.setattr(core, "DIAGNOSE_POINTS", 60)
+    true = 0.08
+    sim, d = run("xiong2020-blade", setup()[3], [SpindleRunout(runout=true)], seed=3)
+    n_valid = int(measure(setup()[0], sim.points).valid.sum())  # what the diagnosis measured
+    assert d.residual.size == d.uv.shape[0] == 60 and d.subset
+    assert d.valid_points == n_valid > 60
+    assert d.summary()["valid_points"] == n_valid and d.summary()["points"] == 60
+    assert f"60 (a spread subset of the {n_valid} valid points)" in diagnosis_text(d)
+    u = d.uv[:, 0]
+    assert u.min() < 0.1 and u.max() > 0.9  # spread along the cut, not its first points
+    assert d.candidates[0].name == "SpindleRunout"
+    _, lo, hi = d.candidates[0].params["runout"]
+    assert lo <= true <= hi
 
 
 @pytest.mark.slow

@@ -37,6 +37,7 @@ from compensation.diagnose.contact import (
     predict,
 )
 from compensation.diagnose.core import (
+    DIAGNOSE_POINTS,
     Comparison,
     Diagnosis,
     ModelFit,
@@ -93,6 +94,7 @@ __all__ = [
     "CHECK_BIC",
     "CHECK_TOP",
     "CONFUSABLE",
+    "DIAGNOSE_POINTS",
     "EVIDENCE_BIC",
     "GN_MAX_NFEV",
     "HINT_WINDOW",

@@ -30,11 +30,13 @@ from compensation.diagnose.noise import (
 from compensation.diagnose.words import failing_regions, orientation
 from compensation.effects.solver import BoundedGLS
 from compensation.model import Model, build_effects
+from metrology.align import spread_subset
 from metrology.moran import inverse_distance_weights
 from metrology.report import measure
 from robotprog.program import nominal_program
 
 __all__ = [
+    "DIAGNOSE_POINTS",
     "Comparison",
     "Diagnosis",
     "ModelFit",
@@ -44,6 +46,13 @@ __all__ = [
     "fit_model",
     "observe",
 ]
+
+# The most measured points a diagnosis compares models on: above it, a spread subset
+# (:func:`metrology.align.spread_subset`, seeded). Every step after the measurement works on
+# the points, some with (n, q) and (n, r) blocks per candidate; 20,000 evenly spread points
+# already resolve the effects' signatures far below the floor, and a 1e6-point scan
+# diagnosed whole needed 9.4 GB (docs/methods/diagnosis.md, "Large measurements").
+DIAGNOSE_POINTS = 20_000
 
 NOISE_FLOOR_NOTE = (
     "the point noise (the decomposition's random sigma; with a stated path "
@@ -56,18 +65,19 @@ NOISE_FLOOR_NOTE = (
 class Diagnosis:
     """The comparison of a model with a measurement.
 
-    Arrays over the n valid measured points: uv (n, 2), xyz (n, 3) aligned ball centres,
-    part frame, mm; measured, predicted (with the model's fitted parameters), residual
-    (n,) mm. rms, max_abs : of the residual, mm; fit_percent : 100 (1 - |r| / |y - mean y|)
-    (NRMSE fit); moran_z, z_critical : residual-corrected Moran Z of the residual and its
-    one-sided critical value; offset_z : the residual along the datum frame's directions
-    against the frame's error (one-sided z);
-    regions : where it fails (:func:`compensation.diagnose.words.failing_regions`);
-    candidates : ranked :class:`Candidate` (best BIC first); confusable : pairs
-    {"pair", "kind", "correlation", "suggestion"}; floor : the non-repeatable floor (mm) and
-    its parts in ``noise``; systematic : whether a systematic residual is left; proposed :
-    the candidate that explains it (or None); verdict : the conclusion in words; fitted :
-    the model's "fit" parameters {"Type.param": (value, lo95, hi95)}.
+    Arrays over the n valid measured points (a spread subset of :data:`DIAGNOSE_POINTS` of
+    them when there are more: ``valid_points`` counts them all): uv (n, 2), xyz (n, 3)
+    aligned ball centres, part frame, mm; measured, predicted (with the model's fitted
+    parameters), residual (n,) mm. rms, max_abs : of the residual, mm; fit_percent :
+    100 (1 - |r| / |y - mean y|) (NRMSE fit); moran_z, z_critical : residual-corrected Moran Z of
+    the residual and its one-sided critical value; offset_z : the residual along the datum
+    frame's directions against the frame's error (one-sided z); regions : where it fails
+    (:func:`compensation.diagnose.words.failing_regions`); candidates : ranked
+    :class:`Candidate` (best BIC first); confusable : pairs {"pair", "kind", "correlation",
+    "suggestion"}; floor : the non-repeatable floor (mm) and its parts in ``noise``;
+    systematic : whether a systematic residual is left; proposed : the candidate that
+    explains it (or None); verdict : the conclusion in words; fitted : the model's "fit"
+    parameters {"Type.param": (value, lo95, hi95)}.
     """
 
     model: Model
@@ -96,6 +106,12 @@ class Diagnosis:
     field_grid: tuple | None = None  # (u (a,), v (b,), field (a, b) mm, significant (a, b))
     timings: dict = field(default_factory=dict)
     internals: dict = field(default_factory=dict, repr=False)  # contact map, noise model
+    valid_points: int = 0  # the measurement's valid points (0: as many as the arrays hold)
+
+    @property
+    def subset(self) -> bool:
+        """Whether the arrays hold a spread subset of the valid points."""
+        return self.valid_points > self.residual.size
 
     def summary(self) -> dict:
         """JSON-ready figures (no per-point arrays)."""
@@ -103,6 +119,7 @@ class Diagnosis:
             "model": self.model.name,
             "model_effects": list(self.model.effects),
             "points": int(self.residual.size),
+            "valid_points": int(max(self.valid_points, self.residual.size)),
             "rms_mm": self.rms,
             "max_abs_mm": self.max_abs,
             "fit_percent": self.fit_percent,
@@ -129,8 +146,9 @@ class Diagnosis:
 
 @dataclass(frozen=True, eq=False)
 class Observation:
-    """The valid measured points of a measurement ``m``: uv (n, 2); xyz (n, 3) aligned
-    ball centres; y (n,) measured errors, mm; x_s, n_s (n, 3) their foot points and
+    """The valid measured points of a measurement ``m`` (a spread subset of
+    :data:`DIAGNOSE_POINTS` of its ``n_valid`` when there are more): uv (n, 2); xyz (n, 3)
+    aligned ball centres; y (n,) measured errors, mm; x_s, n_s (n, 3) their foot points and
     outward normals on the design surface; frame_rows (n, 6) [n, xyz x n]; frame_cov
     (6, 6) the datum frame's twist covariance (part frame: v mm, w rad)."""
 
@@ -142,6 +160,7 @@ class Observation:
     n_s: np.ndarray
     frame_rows: np.ndarray
     frame_cov: np.ndarray
+    n_valid: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -198,7 +217,10 @@ def observe(part, points, measurement, cache: dict) -> Observation:
     """The :class:`Observation` of ``points`` (aligned and decomposed unless a ready
     ``measurement`` is given); the datum frame's covariance is kept in ``cache``."""
     m = measurement if measurement is not None else measure(part, points)
-    ok = m.valid
+    ok = np.flatnonzero(m.valid)
+    n_valid = ok.size
+    if n_valid > DIAGNOSE_POINTS:
+        ok = ok[spread_subset(m.centres[ok], DIAGNOSE_POINTS)]
     uv = np.column_stack([m.u[ok], m.v[ok]])
     xyz, y = m.centres[ok], m.error[ok]
     x_s = part.surface.evaluate(uv[:, 0], uv[:, 1])
@@ -207,7 +229,7 @@ def observe(part, points, measurement, cache: dict) -> Observation:
     fkey = ("datum frame", id(m))
     if fkey not in cache:
         cache[fkey] = (m, datum_frame_covariance(part, m.points, m.T_part_tracker))
-    return Observation(m, uv, xyz, y, x_s, n_s, frame_rows, cache[fkey][1])
+    return Observation(m, uv, xyz, y, x_s, n_s, frame_rows, cache[fkey][1], n_valid)
 
 
 def _free_params(model, effects):
@@ -446,6 +468,7 @@ def _assemble(model, obs, fit, cmp, noise, found, timings) -> Diagnosis:
         fitted=cmp.fitted,
         field_grid=grid,
         timings={k: round(v, 3) for k, v in timings.items()},
+        valid_points=obs.n_valid,
         internals={
             "contact_map": fit.cmap,
             "noise": noise,

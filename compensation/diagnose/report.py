@@ -24,7 +24,8 @@ def diagnosis_text(d: Diagnosis, refit: Refit | None = None) -> str:
     um = 1000
     lines = [
         f"diagnosis of model {d.model.name} ({', '.join(d.model.effects) or 'no effects'})",
-        f"  points          {d.residual.size}",
+        f"  points          {d.residual.size}"
+        + (f" (a spread subset of the {d.valid_points} valid points)" if d.subset else ""),
         f"  residual        RMS {d.rms * um:.1f} um, max |r| {d.max_abs * um:.1f} um, fit "
         f"{d.fit_percent:.1f} %, floor {d.floor * um:.1f} um",
         f"  in the frame    RMS {d.rms_in_frame * um:.1f} um less the datum frame's "
