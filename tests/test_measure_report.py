@@ -164,3 +164,33 @@ def test_moran_weights_over_foot_points_keep_white_noise_white(dense_scan):
     np.testing.assert_allclose(m.feet, part.surface.evaluate(m.u, m.v), atol=1e-9)
     assert abs(z_feet) < 3.0
     assert z_centres > 3.0
+
+
+@pytest.mark.parametrize(("frame", "code"), [("fine", 1), ("datums", 0)])
+def test_a_failed_fine_alignment_fails_the_fine_frame_and_warns_in_the_datum_frame(
+    simulated, tmp_path, monkeypatch, frame, code
+):
+    """The report is written either way; in the fine frame its errors were taken at a pose
+    that is no fit (exit 1, one line), in the datum frame they stand (exit 0, a warning)."""
+    import dataclasses
+
+    import metrology.report
+    from metrology.align import Status
+
+    real = metrology.report.align
+
+    def failing(*args, **kwargs):
+        res = real(*args, **kwargs)
+        return dataclasses.replace(res, status=Status.FAILURE, message="too few points left")
+
+    monkeypatch.setattr(metrology.report, "align", failing)
+    _, _, out, part_file = simulated
+    src = out / "points.csv"
+    args = ["measure-report", str(src), "--part", str(part_file), "--frame", frame]
+    res = CliRunner().invoke(main, [*args, "-o", str(tmp_path)])
+    assert res.exit_code == code, res.output
+    assert (tmp_path / "points" / "summary.json").exists()
+    lines = [x for x in res.stderr.splitlines() if x.startswith("robomill:")]
+    assert len(lines) == 1 and str(src) in lines[0] and "too few points left" in lines[0]
+    assert ("not at a fit" in lines[0]) == (frame == "fine")
+    assert ("warning" in lines[0]) == (frame == "datums")

@@ -155,6 +155,37 @@ def measure_report(
     print_measurement(m, frame)
     for f in files:
         click.echo(f"  wrote           {shown(f)}")
+    _check_fine_alignment(m, frame, points_file)
+
+
+class FailedResult(click.ClickException):
+    """A result that was written but does not hold: one line on stderr, exit status 1."""
+
+    exit_code = 1
+
+    def show(self, file=None) -> None:
+        click.echo(f"robomill: {self.message}", err=True)
+
+
+def _check_fine_alignment(m, frame: str, points_file: Path) -> None:
+    """A failed fine alignment: in the fine frame the errors were taken at a pose that is
+    no fit (exit 1, the report kept for inspection); in the datum frame they stand and only
+    the fine-fit figures do not (a warning)."""
+    from metrology.align import Status
+
+    a = m.alignment
+    if a.status is not Status.FAILURE:
+        return
+    if frame == "fine":
+        raise FailedResult(
+            f"{points_file}: the fine alignment failed ({a.message}); the report's errors "
+            "were taken at its start pose, not at a fit"
+        )
+    click.echo(
+        f"robomill: warning: {points_file}: the fine alignment failed ({a.message}); the "
+        "errors are in the datum frame and stand, the fine-fit figures do not",
+        err=True,
+    )
 
 
 def print_measurement(m, frame: str) -> None:
