@@ -86,10 +86,19 @@ def _least_median_residuals(P: np.ndarray) -> np.ndarray:
     the least-squares plane so that every residual grows and the robust sigma with them
     (masking: a 1.3 mm outlier on a 12-point face stood at 3.8 sigmas); the plane fitted
     without it does not."""
+    P = np.asarray(P, dtype=float)
     k = len(P)
-    planes = [fit_plane(P)] + [fit_plane(np.delete(P, i, axis=0)) for i in range(k)]
-    res = np.array([(P - pl.point) @ pl.normal for pl in planes])  # (k + 1, k)
-    return res[np.argmin(np.median(np.abs(res), axis=1))]
+    full = fit_plane(P)
+    # The k leave-one-out planes as fit_plane fits them, in one batched SVD (this ran for
+    # every face of every coarse alignment, 20 of them per datum frame covariance).
+    Q = np.broadcast_to(P, (k, k, 3))[~np.eye(k, dtype=bool)].reshape(k, k - 1, 3)
+    c = Q.mean(axis=1)  # Q[i]: P without point i
+    _, s, Vt = np.linalg.svd(Q - c[:, None], full_matrices=False)
+    flat = s[:, 1] <= 1e-9 * np.maximum(s[:, 0], 1e-300)
+    if flat.any():  # collinear without that point: fit_plane says so
+        fit_plane(Q[int(np.argmax(flat))])
+    res = np.array([(P - full.point) @ full.normal] + [(P - c[i]) @ Vt[i, 2] for i in range(k)])
+    return res[np.argmin(np.median(np.abs(res), axis=1))]  # (k + 1, k) residuals: the best row
 
 
 def _deleted_t(P: np.ndarray, i: int) -> float:
