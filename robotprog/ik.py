@@ -160,6 +160,23 @@ def _station_cost(robot: Robot, q: np.ndarray, objective: str, normal: np.ndarra
     return 1.0 / m["margin"] + 0.1 * np.log(m["condition"])
 
 
+def _station_costs(robot: Robot, Q: np.ndarray, objective: str, normal: np.ndarray) -> np.ndarray:
+    """:func:`_station_cost` of every row of Q : (k, n), the same numbers; the clearance
+    objective batched (margins, and the condition numbers by one stacked SVD), since a
+    path's search scores thousands of solutions."""
+    if objective == "stiffness" or len(Q) == 0:
+        return np.array([_station_cost(robot, q, objective, normal) for q in Q], float)
+    half = (robot.upper - robot.lower) / 2
+    mid = (robot.upper + robot.lower) / 2
+    margin = np.min(1 - np.abs(Q - mid) / half, axis=1)
+    J = np.array([robot.jacobian(q) for q in Q])  # (k, 6, n)
+    sv = np.linalg.svd(np.concatenate([J[:, :3] / 1000.0, J[:, 3:]], axis=1), compute_uv=False)
+    with np.errstate(divide="ignore"):
+        cond = np.where(sv[:, -1] > 0, sv[:, 0] / sv[:, -1], np.inf)
+        out = 1.0 / margin + 0.1 * np.log(cond)
+    return np.where(margin <= 0, np.inf, out)
+
+
 def _diagnose(cell, tips, axes, stations, cost, phis, rng) -> str:
     """Why no chain of orientations exists: stations that no orientation reaches within
     the joint limits (tried from many starts), and stations that are reachable only with a
@@ -331,6 +348,7 @@ def solve_path(
     for a, idx in enumerate(stations):
         T = cell.flange_targets(tool_poses(tips[[idx] * phi_steps], axes[[idx] * phi_steps], phis))
         normal = None if nrm is None else nrm[idx]
+        found, from_phi = [], []  # the converged solutions at this station, and their phi
         for p in range(phi_steps):
             if a == 0:
                 starts = list(_seeds(robot, rng, 12))
@@ -338,16 +356,19 @@ def solve_path(
                 # Warm starts: the same phi and its neighbours at the previous station.
                 cand = [p, (p - 1) % phi_steps, (p + 1) % phi_steps]
                 starts = [qs[a - 1, c] for c in cand if np.isfinite(cost[a - 1, c])]
-            best = (np.inf, None)
             for q0 in starts:
                 q, ok, _ = ik(robot, T[p], q0, tol_pos=1e-4, tol_rot=1e-7)
-                if not ok:
-                    continue
-                c = _station_cost(robot, q, objective, normal)
-                if c < best[0]:
-                    best = (c, q)
-            if best[1] is None:
+                if ok:
+                    found.append(q)
+                    from_phi.append(p)
+        costs = _station_costs(robot, np.array(found).reshape(-1, robot.nq), objective, normal)
+        for p in range(phi_steps):
+            mine = np.flatnonzero(np.array(from_phi, dtype=int) == p)
+            # The cheapest of this phi's solutions, the first on a tie; none below inf: none.
+            if mine.size == 0 or not np.isfinite(costs[mine].min()):
                 continue
+            pick = mine[int(np.argmin(costs[mine]))]
+            best = (costs[pick], found[pick])
             qs[a, p] = best[1]
             if a == 0:
                 cost[a, p] = best[0]
