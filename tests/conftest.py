@@ -81,37 +81,37 @@ def default_cut(tmp_path_factory):
     return cut
 
 
-# Seconds each of the longest test files takes, estimated from the test durations of a
-# two-worker run on a loaded machine (2026-12-21, scaled by its slowdown of about 1.6); only
-# their order matters. xdist hands out whole files in this order, longest first, so the
-# longest does not start last (make passes --no-loadscope-reorder: xdist's own order is by
-# test count). Files not listed follow in collection order.
+# Seconds each of the longest test files takes, from the test durations of a two-worker run
+# on an idle machine (2026-12-21, after the interrupt and batch tests were cut to 4 and 2
+# inputs); only their order matters. xdist hands out whole files in this order, longest
+# first, so the longest does not start last (make passes --no-loadscope-reorder: xdist's
+# own order is by test count). Files not listed follow in collection order.
 FILE_SECONDS = {
-    "test_interrupts.py": 120,
-    "test_ilc_run.py": 100,
-    "test_acceptance_loop.py": 95,
-    "test_acceptance_diagnose.py": 95,
-    "test_mirror.py": 85,
-    "test_cli.py": 65,
-    "test_acceptance_diagnose_default.py": 60,
-    "test_corpus.py": 50,
-    "test_browser.py": 45,
-    "test_batch.py": 38,
+    "test_acceptance_loop.py": 110,
+    "test_acceptance_diagnose.py": 92,
+    "test_mirror.py": 92,
+    "test_ilc_run.py": 90,
+    "test_corpus.py": 80,
+    "test_browser.py": 78,
+    "test_cli.py": 68,
+    "test_interrupts.py": 60,
+    "test_acceptance_diagnose_default.py": 50,
+    "test_batch.py": 45,
+    "test_web.py": 42,
+    "test_dynamics.py": 40,
+    "test_alignment.py": 38,
+    "test_diagnose.py": 38,
     "test_fit_check.py": 30,
-    "test_web.py": 25,
-    "test_outdir.py": 20,
-    "test_dynamics.py": 20,
-    "test_diagnose.py": 18,
-    "test_alignment.py": 17,
-    "test_tracking.py": 15,
-    "test_world.py": 15,
-    "test_distance.py": 14,
-    "test_measure_report.py": 10,
-    "test_toolpath.py": 10,
-    "test_ik.py": 9,
+    "test_tracking.py": 25,
+    "test_outdir.py": 22,
+    "test_world.py": 20,
+    "test_distance.py": 19,
+    "test_program.py": 17,
+    "test_ik.py": 15,
+    "test_toolpath.py": 13,
+    "test_measure_report.py": 13,
     "test_readme.py": 9,
     "test_effects.py": 8,
-    "test_program.py": 8,
 }
 
 
