@@ -62,6 +62,7 @@ __all__ = [
     "load_model",
     "load_plugin_file",
     "plugin_error",
+    "read_plugins",
 ]
 
 MODEL_SCHEMA = "robomill-model"
@@ -361,19 +362,11 @@ def _path_noise(path: Path, text: str, i: int, table: dict) -> tuple[float, floa
     return (out["sigma"], out["corr_time"])
 
 
-def load_model(path: str | Path) -> Model:
-    """Read a ``model.toml``. InputFileError names the file, line and field of any
-    problem (unknown effect or parameter, a value outside its bounds, noise settings, a
-    plugin file that does not import)."""
-    path = Path(path)
-    text, data = read_toml(path)
-    check_header(
-        path,
-        text,
-        data,
-        MODEL_SCHEMA,
-        {"format", "version", "name", "description", "effect", "plugins"},
-    )
+def read_plugins(path: Path, text: str, data: dict) -> tuple[type, ...]:
+    """The effect registry of a model or world file: the library's and its ``[plugins]``
+    paths' effects (each file relative to ``path``). InputFileError with the line for a
+    malformed table, a plugin file that does not import, or one that shadows a library
+    effect."""
     plugins: list[type] = []
     table = data.get("plugins", {})
     if not isinstance(table, dict):
@@ -406,9 +399,25 @@ def load_model(path: str | Path) -> Model:
         except PluginError as exc:
             raise InputFileError(path, "plugins.paths", str(exc), line) from None
     try:
-        registry = effect_registry(tuple(plugins))
+        return effect_registry(tuple(plugins))
     except PluginError as exc:
         raise InputFileError(path, "plugins.paths" if paths else "", str(exc), line) from None
+
+
+def load_model(path: str | Path) -> Model:
+    """Read a ``model.toml``. InputFileError names the file, line and field of any
+    problem (unknown effect or parameter, a value outside its bounds, noise settings, a
+    plugin file that does not import)."""
+    path = Path(path)
+    text, data = read_toml(path)
+    check_header(
+        path,
+        text,
+        data,
+        MODEL_SCHEMA,
+        {"format", "version", "name", "description", "effect", "plugins"},
+    )
+    registry = read_plugins(path, text, data)
     tables = data.get("effect", [])
     if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
         raise InputFileError(

@@ -288,3 +288,51 @@ def test_a_plugin_raising_inside_the_diagnosis_is_one_line(default_cut, tmp_path
         f"robomill: error: plugin {tmp_path / 'fx.py'}: Broken.design_matrix raised "
         "ZeroDivisionError: division by zero (line "
     )
+
+
+# --- plugins in world files ----------------------------------------------------------------
+
+
+def _world_with_plugin(folder, effect_text: str) -> object:
+    """The default world with ``[plugins] paths = ["fx.py"]`` and ``effect_text`` (a TOML
+    fragment of [[effect]] tables) appended, written to ``folder``."""
+    world = folder / "world.toml"
+    base = (ROOT / "samples" / "worlds" / "default.toml").read_text()
+    head, sep, rest = base.partition("\n[")  # [plugins] before the first table
+    world.write_text(f'{head}\n[plugins]\npaths = ["fx.py"]\n{sep}{rest}\n{effect_text}')
+    return world
+
+
+def test_a_world_simulates_a_user_effect_from_its_plugins(tmp_path):
+    """A user's effect named in a world file's [plugins], as in a model file: loaded,
+    hidden as the file says, and simulated (a radius 0.05 mm larger cuts 0.05 mm deeper,
+    against the same world without it); a plugin shadowing a library effect is refused
+    with its line."""
+    import dataclasses
+
+    import numpy as np
+
+    from cam.part import load_part
+    from compensation.sim import load_world, simulate
+    from robotprog.cell import load_cell
+
+    code = "return np.ones((ctx.n, 1))"
+    (tmp_path / "fx.py").write_text("import numpy as np\n" + _effect("RadiusStep", code))
+    world_file = _world_with_plugin(
+        tmp_path, '[[effect]]\ntype = "RadiusStep"\nstep = 0.05\nhidden = true\n'
+    )
+    part = load_part(ROOT / "samples" / "cylinder-section" / "part.toml")
+    world = load_world(world_file, part)
+    step = world.effects[-1]
+    assert type(step.effect).__name__ == "RadiusStep" and step.hidden
+    assert step.effect.values["step"] == 0.05
+    cell = load_cell(CELL)
+    without = dataclasses.replace(world, effects=world.effects[:-1])
+    cut = simulate(part, cell, world).cut
+    ref = simulate(part, cell, without).cut
+    ok = cut.cut & ref.cut
+    np.testing.assert_allclose(np.median(cut.error[ok] - ref.error[ok]), -0.05, atol=0.005)
+    # The plugin may not replace a library effect, in a world file as in a model file.
+    (tmp_path / "fx.py").write_text(_effect("ToolBending"))
+    with pytest.raises(InputFileError, match=r"world\.toml:\d+: plugins\.paths: .*ToolBending"):
+        load_world(world_file, part)

@@ -16,14 +16,14 @@ from pathlib import Path
 from cam.errors import InputFileError, check_header, line_of_key, read_toml
 from cam.limits import BYTES_PER_DEXEL, BYTES_PER_PROBE_POINT, check_size
 from cam.part import Part
-from compensation.effects import EFFECTS, Effect
+from compensation.effects import Effect
+from compensation.model import read_plugins
 from metrology.tracker import Tracker
 from robotprog.cell import read_pose
 
 __all__ = ["WORLD_SCHEMA", "World", "WorldEffect", "load_world", "reseeded"]
 
 WORLD_SCHEMA = "robomill-world"
-_BY_NAME = {cls.__name__: cls for cls in EFFECTS}
 
 # (lower, upper, unit, lower open, upper open, whole number) of every numeric field other
 # than an effect's parameters (those are bounded by the effect's declaration).
@@ -117,7 +117,9 @@ class World:
     path: Path | None = None
 
 
-def _effect(path: Path, text: str, index: int, table, seed: int, part: Part) -> WorldEffect:
+def _effect(
+    path: Path, text: str, index: int, table, seed: int, part: Part, by_name: dict
+) -> WorldEffect:
     if not isinstance(table, dict):
         raise InputFileError(
             path,
@@ -126,14 +128,14 @@ def _effect(path: Path, text: str, index: int, table, seed: int, part: Part) -> 
             line_of_key(text, "", "effect"),
         )
     kind = table.get("type")
-    if kind not in _BY_NAME:
+    if kind not in by_name:
         raise InputFileError(
             path,
             f"effect[{index}].type",
-            f"must be one of {', '.join(sorted(_BY_NAME))}; got {kind!r}",
+            f"must be one of {', '.join(sorted(by_name))}; got {kind!r}",
             line_of_key(text, "effect", "type", index),
         )
-    cls = _BY_NAME[kind]
+    cls = by_name[kind]
     params = {p.name: p for p in cls.params}
     settings = [
         k
@@ -191,8 +193,14 @@ def load_world(path: str | Path, part: Part) -> World:
     file's material). InputFileError names the file, line and field of any problem."""
     path = Path(path)
     text, data = read_toml(path)
-    allowed = {"format", "version", "name", "description", "seed", "effect", "tracker", "sampling"}
+    allowed = {
+        *("format", "version", "name", "description", "seed"),
+        *("effect", "tracker", "sampling", "plugins"),
+    }
     check_header(path, text, data, WORLD_SCHEMA, allowed)
+    # User effects as in a model file: a world can simulate the effect a user wrote before
+    # it goes into their model.
+    by_name = {cls.__name__: cls for cls in read_plugins(path, text, data)}
     for key in ("name", "description"):
         if key in data and not isinstance(data[key], str):
             raise InputFileError(path, key, "must be a string", line_of_key(text, "", key))
@@ -209,7 +217,9 @@ def load_world(path: str | Path, part: Part) -> World:
         raise InputFileError(
             path, "effect", "must be [[effect]] tables", line_of_key(text, "", "effect")
         )
-    effects = tuple(_effect(path, text, i, t, seed, part) for i, t in enumerate(effect_list))
+    effects = tuple(
+        _effect(path, text, i, t, seed, part, by_name) for i, t in enumerate(effect_list)
+    )
     tr = _table(path, text, data, "tracker", ("xyz", "rpy_deg", *_TRACKER))
     T = read_pose(path, text, data, "tracker", tuple(_TRACKER))
     extra = {k: _number(path, text, "tracker", k, tr[k], _TRACKER[k]) for k in _TRACKER if k in tr}
