@@ -506,6 +506,31 @@ def test_bad_plugin_path_is_an_input_error(tmp_path):
 
 
 @pytest.mark.slow
+def test_every_add_step_is_kept_in_the_files(tmp_path):
+    """A refit's diagnosis.json keeps every step (its summary and the effect added, the
+    first ranking with it) and diagnosis.txt every step's text in order; the top level
+    stays the last step's."""
+    from compensation.diagnose import Refit
+
+    part, cell, program, model, _ = setup()
+    sim, d0 = run("xiong2020-blade", model, [SpindleRunout(runout=0.08)], seed=3)
+    added = model.with_effect("SpindleRunout")
+    d1 = diagnose(part, cell, sim.points, added, program=program, dexels=DEXELS, cache=CACHE)
+    write_diagnosis(Refit((d0, d1), ("SpindleRunout",)), tmp_path)
+    got = json.loads((tmp_path / "diagnosis.json").read_text())
+    assert [s["added"] for s in got["steps"]] == ["", "SpindleRunout"]
+    first = [c["name"] for c in got["steps"][0]["candidates"]]
+    assert first == [c.name for c in d0.candidates] and "SpindleRunout" in first[:2]
+    assert got["steps"][1]["rms_mm"] == pytest.approx(d1.rms) == got["rms_mm"]
+    assert got["steps"][0]["rms_mm"] == pytest.approx(d0.rms) and d0.rms > 2 * d1.rms
+    text = (tmp_path / "diagnosis.txt").read_text()
+    head0, head1 = "== step 0: the model\n", "== step 1: with SpindleRunout\n"
+    assert text.index(head0) == 0 and text.index(head1) > 0
+    step0 = text[: text.index(head1)]
+    assert "candidates (best first):" in step0 and f"{d0.rms * 1000:.1f} um" in step0
+    assert text.count("diagnosis of model") == 2
+
+
 def test_write_diagnosis_and_cli(tmp_path):
     from click.testing import CliRunner
 

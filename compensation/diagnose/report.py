@@ -152,16 +152,28 @@ def refit_png(r: Refit) -> bytes:
 
 def write_diagnosis(d: Diagnosis | Refit, out_dir) -> list[Path]:
     """diagnosis.json, diagnosis.txt, diagnosis_points.csv, diagnosis_maps.png and
-    candidates.png in ``out_dir`` (for a Refit: of its last step, the candidates of its
-    first, the refit's table in diagnosis.json, plus refit.png and before_maps.png), each
-    written atomically; returns the paths."""
+    candidates.png in ``out_dir``, each written atomically; returns the paths. For a Refit:
+    the files of its last step, with every step kept (``steps`` in diagnosis.json: each
+    step's summary and the effect it added; diagnosis.txt: each step's text in order), the
+    refit's table, the candidates of its first step, refit.png and before_maps.png."""
     out = Path(out_dir)
     refit = d if isinstance(d, Refit) else None
     last = refit.steps[-1] if refit else d
     first = refit.steps[0] if refit else d
     summary = last.summary()
+    text = diagnosis_text(last, refit)
     if refit:
         summary["refit"] = refit.table()
+        added = ("", *refit.added)
+        summary["steps"] = [
+            {"added": a, **s.summary()} for s, a in zip(refit.steps, added, strict=True)
+        ]
+        heads = [
+            f"step {k}: {'the model' if not a else 'with ' + ', '.join(added[1 : k + 1])}"
+            for k, a in enumerate(added)
+        ]
+        parts = [diagnosis_text(s) for s in refit.steps[:-1]] + [text]
+        text = "\n".join(f"== {h}\n{t}" for h, t in zip(heads, parts, strict=True))
     rows = ["u,v,x,y,z,measured_mm,predicted_mm,residual_mm"] + [
         f"{a:.6f},{b:.6f},{x:.6f},{yy:.6f},{z:.6f},{mm:.6f},{p:.6f},{r:.6f}"
         for (a, b), (x, yy, z), mm, p, r in zip(
@@ -170,7 +182,7 @@ def write_diagnosis(d: Diagnosis | Refit, out_dir) -> list[Path]:
     ]
     files = [
         atomic.write_text(out / "diagnosis.json", json.dumps(_jsonable(summary), indent=2) + "\n"),
-        atomic.write_text(out / "diagnosis.txt", diagnosis_text(last, refit)),
+        atomic.write_text(out / "diagnosis.txt", text),
         atomic.write_text(out / "diagnosis_points.csv", "\n".join(rows) + "\n"),
         atomic.write_bytes(out / "diagnosis_maps.png", maps_png(last)),
         atomic.write_bytes(out / "candidates.png", ranking_png(first)),
