@@ -19,6 +19,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from cam.memo import memoized
+
 __all__ = ["CutResult", "dexel_cylinder_entry", "simulate_cut"]
 
 
@@ -95,6 +97,7 @@ class CutResult:
         return trimesh.Trimesh(self.machined_points, faces, process=False)
 
 
+@memoized()
 def simulate_cut(
     design,
     tips: np.ndarray,
@@ -116,7 +119,8 @@ def simulate_cut(
     cylinder whose axis passes within R + H of that midpoint; with axis samples spaced h,
     one of them then lies within R + H + h / 2. Only those pose-dexel pairs are evaluated.
     ``method="window"`` instead searches the pose sequence from the pose nearest each
-    dexel (much faster for densely sampled paths, see :func:`_window_entries`).
+    dexel (much faster for densely sampled paths, see :func:`_window_entries`). Memoised
+    (:mod:`cam.memo`).
     """
     tips, axes = np.asarray(tips, float), np.asarray(axes, float)
     m = len(tips)

@@ -20,6 +20,7 @@ from cam import atomic
 from cam.cl import CutterLocations, cutter_locations, write_cl
 from cam.envelope import EnvelopeCheck, envelope_check
 from cam.errormap import draw_error_map, error_csv, error_mesh, png_bytes
+from cam.memo import memoized
 from cam.part import Part, dump_surface
 from cam.ruled import RuledSurface
 from cam.toolpath import (
@@ -125,7 +126,44 @@ def plan_tool_path(
     surface, so a compensated path shows the offset it deliberately makes. ``initial_axis``
     starts the fit from a given axis surface (the path that was cut, for an incremental
     compensation) instead of the design's offset rulings, and ``leads_of`` keeps the entry
-    and exit of those CL poses (see :func:`cam.cl.cutter_locations`)."""
+    and exit of those CL poses (see :func:`cam.cl.cutter_locations`). The
+    result is memoised (:mod:`cam.memo`): the same part and options give the path planned
+    first, its warnings (:class:`cam.toolpath.ToolPathWarning`) issued again."""
+    tp = _plan_tool_path(
+        part,
+        grid,
+        check_grid,
+        chord_tol,
+        overrun,
+        tol,
+        max_iter,
+        degree,
+        knots,
+        targets,
+        initial_axis,
+        leads_of,
+    )
+    for msg in tp.warnings:
+        warnings.warn(msg, ToolPathWarning, stacklevel=2)
+    return tp
+
+
+@memoized()
+def _plan_tool_path(
+    part,
+    grid,
+    check_grid,
+    chord_tol,
+    overrun,
+    tol,
+    max_iter,
+    degree,
+    knots,
+    targets,
+    initial_axis,
+    leads_of,
+) -> ToolPath:
+    """The work of :func:`plan_tool_path`, its warnings left to it."""
     design = part.surface
     if not isinstance(design, RuledSurface):
         raise ToolPathError("flank-milling paths need a ruled design surface")
@@ -133,8 +171,6 @@ def plan_tool_path(
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     found = check_design(design, R, L)
-    for msg in found:
-        warnings.warn(msg, ToolPathWarning, stacklevel=2)
     initial = (
         initial_axis_surface(design, R, part.cutting.tip_curve, degree, knots)
         if initial_axis is None
@@ -145,7 +181,6 @@ def plan_tool_path(
     times["fit"] = time.perf_counter() - t0
     if fit.status != "converged":
         found.append(f"the tool-axis fit did not converge: {fit.message}")
-        warnings.warn(found[-1], ToolPathWarning, stacklevel=2)
     tip_edge, _, _ = tip_and_top(design, part.cutting.tip_curve)
     reverse = _direction_reversed(fit.axis, design, part.cutting.mode)
 

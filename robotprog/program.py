@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from cam import se3
 from cam.cl import CutterLocations
+from cam.memo import memoized
 from robotprog.cell import Cell, tool_poses
 from robotprog.ik import PathIK, ik, same_configuration, solve_path
 
@@ -209,11 +210,12 @@ def build_program(cell: Cell, cl: CutterLocations, path_ik: PathIK) -> RobotProg
     return RobotProgram(t, q, np.interp(t, cl.t, cl.feed), x, cell, cl)
 
 
+@memoized()
 def path_program(cell: Cell, cl: CutterLocations, **ik_options) -> tuple[RobotProgram, PathIK]:
     """The program of CL path ``cl`` in ``cell`` and the path's IK. ``ik_options`` go to
     :func:`robotprog.ik.solve_path` (``normals``, ``objective``, ``phi``, ``q0``). Raises
     :class:`robotprog.ik.IKError` where the cell cannot reach the path, ``ValueError``
-    where a program sample is not reached."""
+    where a program sample is not reached. Memoised (:mod:`cam.memo`)."""
     sol = solve_path(cell, cl.tip, cl.axis, **ik_options)
     return build_program(cell, cl, sol), sol
 

@@ -43,7 +43,11 @@ def main(argv: list[str] | None = None) -> None:
     import cam.toolpath as tp_mod
     from cam.envelope import interpolate_poses, swept_distance
     from cam.part import load_part
-    from cam.plan import plan_tool_path
+    from cam.plan import _plan_tool_path, plan_tool_path
+
+    def planned(part):
+        _plan_tool_path.cache_clear()  # time the planning, not the memo (cam.memo)
+        return plan_tool_path(part)
 
     lines = [
         f"Measured by `make bench` on {platform.machine()}, Python "
@@ -63,7 +67,7 @@ def main(argv: list[str] | None = None) -> None:
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    times[solver], plan = _best(lambda p=part: plan_tool_path(p), args.repeat)
+                    times[solver], plan = _best(lambda p=part: planned(p), args.repeat)
             finally:
                 tp_mod._pick_solver = orig
             if solver == "CLARABEL":
