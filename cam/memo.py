@@ -27,7 +27,7 @@ from collections import OrderedDict
 __all__ = ["memoized"]
 
 
-def memoized(maxsize: int = 8, max_bytes: int = 128 << 20):
+def memoized(maxsize: int = 64, max_bytes: int = 64 << 20):
     """Decorator: keep the results of the last ``maxsize`` distinct calls, at most
     ``max_bytes`` of them pickled (a result over a quarter of that is not kept: a dense
     cut simulation is computed again rather than held); see the module docstring. The

@@ -33,6 +33,7 @@ from cam.distance import (
     control_point_jacobian,
     signed_distance,
 )
+from cam.memo import memoized
 from cam.ruled import RuledSurface
 
 __all__ = [
@@ -295,6 +296,7 @@ def _solve(prob: cp.Problem, solver: str) -> None:
             pass  # prob.status tells the caller
 
 
+@memoized()
 def fit_tool_axis_surface(
     targets: np.ndarray,
     R: float,
@@ -316,7 +318,8 @@ def fit_tool_axis_surface(
     fell by less than stall[1] mm over the last stall[0] iterations, or when the trust
     region falls below 1e-9 mm. extension : the rulings are lengthened by this fraction at both
     ends for the distance evaluation, so targets at the ends of the rulings keep interior
-    foot points.
+    foot points. Memoised (:mod:`cam.memo`): paths planned with other CL or check settings
+    share the fit.
     """
     X = np.asarray(targets, float)
     if X.ndim != 2 or X.shape[1] != 3 or X.shape[0] == 0:

@@ -15,6 +15,7 @@ turns a request for tens of GB into a failure of the case instead of the machine
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
@@ -391,7 +392,14 @@ def test_harness_finds_each_kind_of_failure(behaviour, expect, found, tmp_path, 
         "names": ["good.toml", "name"],
         "slow": False,
     }
-    problems = run_case(case, tmp_path, monkeypatch)
+    # No collection of the worker's heap inside the 0.2 s: one took 0.14 s here and once
+    # put a case that refuses at once past its limit.
+    gc.collect()
+    gc.disable()
+    try:
+        problems = run_case(case, tmp_path, monkeypatch)
+    finally:
+        gc.enable()
     if found is None:
         assert problems == []
     else:

@@ -82,7 +82,7 @@ def test_lp_is_dpp_and_built_once(monkeypatch):
     monkeypatch.setattr(tp_mod, "build_minimax_lp", counting)
     part = load_part(XIONG)
     R = part.tool.radius
-    fit = tp_mod.fit_tool_axis_surface(
+    fit = tp_mod.fit_tool_axis_surface.uncached(  # the plain fit: it must build its LP
         design_grid(part.surface, 8, 4), R, initial_axis_surface(part.surface, R), max_iter=6
     )
     assert len(calls) == 1 and len(solves) >= 2

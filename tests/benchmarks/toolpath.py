@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> None:
 
     def planned(part):
         _plan_tool_path.cache_clear()  # time the planning, not the memo (cam.memo)
+        tp_mod.fit_tool_axis_surface.cache_clear()
         return plan_tool_path(part)
 
     lines = [
