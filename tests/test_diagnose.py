@@ -32,6 +32,7 @@ from compensation.effects import (
     PathRepeatability,
     SpindleRunout,
     SpindleTilt,
+    ThermalDrift,
     ToolBending,
     ToolWear,
 )
@@ -359,6 +360,30 @@ def test_joint_offsets_found_and_refit_falls_to_the_floor():
     before, after = res.steps
     assert after.rms < 0.5 * before.rms and after.rms <= 1.2 * before.floor
     assert after.moran_z < Z_CRIT and not after.systematic
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("drift", "seed"),
+    [({"dx": 0.1, "tau": 20.0}, 11), ({"dx": 0.07, "dy": -0.07, "tau": 4.0}, 13)],
+)
+def test_an_added_thermal_drift_is_refit_from_its_first_order_fit(drift, seed):
+    """--add ThermalDrift: from its defaults (no drift, tau 600 s) the time constant is not
+    seen at all and the refit ended near the prior's middle (tau ~ 50,000 s) with the
+    residual where it was; from the effect's fit on the contact map (the ranking's, or
+    one made there when it was not ranked) it falls to the floor and tau stays on the
+    scale of the cut."""
+    part, cell, program, model, _ = setup()
+    sim, _ = run("xiong2020-blade", model, [ThermalDrift(**drift)], seed=seed)
+    res = add_and_refit(
+        part, cell, sim.points, model, ["ThermalDrift"], program=program, dexels=DEXELS, cache=CACHE
+    )
+    before, after = res.steps
+    assert before.systematic and not after.systematic
+    assert after.rms < 0.6 * before.rms and after.rms <= after.floor
+    # The cut lasts 7.3 s. (The interval does not yet cover the true tau: 20 s gives
+    # 1 .. 7.7 s, 4 s gives 1 .. 3.9 s; one cut hardly sees the time constant.)
+    assert after.fitted["ThermalDrift.tau"][0] < 60.0
 
 
 @pytest.mark.slow

@@ -69,17 +69,18 @@ def diagnosis_backend():
     return backend, None
 
 
-def diagnosis_extras(backend, program, measurement) -> dict:
+def diagnosis_extras(backend, program, measurement, start=None) -> dict:
     """What the workspace knows and the backend's ``diagnose`` can take beyond the
-    interface: the program that cut the part (a compensated one after an iteration) and
-    the measurement already made (the ones it takes and that are not None)."""
+    interface: the program that cut the part (a compensated one after an iteration), the
+    measurement already made, and where the refit of an added effect starts (the ones it
+    takes and that are not None)."""
     import inspect
 
     try:
         params = inspect.signature(backend.diagnose).parameters
     except (TypeError, ValueError):
         return {}
-    known = {"program": program, "measurement": measurement}
+    known = {"program": program, "measurement": measurement, "start": start}
     return {k: v for k, v in known.items() if k in params and v is not None}
 
 

@@ -422,7 +422,7 @@ class Workspace:
                 self._status.progress = 0.85 + 0.15 * float(a)
         self._notify("status")
 
-    def _diagnose(self, restart: bool, change: str | None = None) -> None:
+    def _diagnose(self, restart: bool, change: str | None = None, start=None) -> None:
         self.diagnosis = None
         if self.model is None or self.points is None or self.measurement is None:
             if restart:
@@ -437,7 +437,7 @@ class Workspace:
             self.points,
             self.model,
             progress=self._progress,
-            **pipeline.diagnosis_extras(backend, self.program, self.measurement),
+            **pipeline.diagnosis_extras(backend, self.program, self.measurement, start),
         )
         self.diagnosis = d
         label = "model: " + (", ".join(self.model.effects) or "no effects")
@@ -462,8 +462,12 @@ class Workspace:
                 self._fail("load a model first")
             if name in self.model.effects:
                 self._fail(f"{name} is already in the model")
+            # The refit starts from the candidate's fit in the diagnosis that ranked it.
+            before = self.diagnosis
+            start_for = getattr(before, "start_for", None)
+            start = start_for(name) if start_for is not None else None
             self.model = self.model.with_effect(name)
-            self._diagnose(restart=False, change=f"+ {name}")
+            self._diagnose(restart=False, change=f"+ {name}", start=start)
             return True
         return False
 

@@ -140,8 +140,9 @@ def demo_diagnosis(part, cell_file, world_file, out_dir: Path, steps: int = 2) -
     print_diagnosis(ds[0])
     while ds[-1].proposed and len(added) < steps:
         added.append(ds[-1].proposed)
-        model = model.with_effect(ds[-1].proposed)
-        ds.append(run(part, cell, sim.points, model, **kw))
+        start = ds[-1].start_for(added[-1])
+        model = model.with_effect(added[-1])
+        ds.append(run(part, cell, sim.points, model, start=start, **kw))
     res = Refit(tuple(ds), tuple(added))
     if added:
         click.echo("add and refit:")

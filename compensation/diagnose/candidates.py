@@ -50,7 +50,9 @@ class Candidate:
     rms_after, rms_in_frame_after : residual RMS after it, mm (the second less the datum
     frame's estimated error); z_after, offset_z_after : Moran Z and the datum-frame offset
     z after it; share : the share of the residual's sum of squares it explains; converged :
-    the solver's status; checked : refitted by full simulation.
+    the solver's status; checked : refitted by full simulation; contact_fit : {name:
+    value} of the fit on the contact map (before any such check): where a refit with the
+    effect added starts.
     """
 
     name: str
@@ -68,10 +70,17 @@ class Candidate:
     share: float
     converged: bool
     checked: bool
+    contact_fit: dict
 
     def as_dict(self) -> dict:
         """The fields as a dict, in their order (the JSON record)."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def start_values(self) -> dict[tuple[str, str], float]:
+        """{(effect, param): value} of the fit on the contact map: where a refit with the
+        effect added starts (``diagnose(..., start=)``), so that a time constant is refined
+        from where that fit put it rather than from its default."""
+        return {(self.name, k): float(v) for k, v in self.contact_fit.items()}
 
 
 def candidate_names(model, candidates=None) -> list[str]:
@@ -179,6 +188,7 @@ def rank_candidates(names, model, cmap, resid, free, noise, tests, say):
                 share=float(max(0.0, 1 - rss / rss0)) if rss0 > 0 else 0.0,
                 converged=fit.success_,
                 checked=False,
+                contact_fit={p.name: float(theta[i]) for i, p in enumerate(cls.params)},
             )
         )
     ranked.sort(key=lambda c: c.bic)
@@ -189,7 +199,13 @@ def check_best(ranked, rediagnose: Callable, model, noise, rss0, say) -> list[Ca
     """The ranked candidates with the best (those within ``CHECK_BIC`` of the best, at most
     ``CHECK_TOP``) refitted through the full simulation (:func:`checked`), ranked again by
     BIC. ``rediagnose(model)`` diagnoses a model on the same measurement without
-    candidates; ``rss0`` is the model's residual sum of squares, mm^2."""
+    candidates, its refit starting from the effects' defaults; ``rss0`` is the model's
+    residual sum of squares, mm^2.
+
+    Started from each candidate's fit on the contact map instead (as an added effect's
+    refit is, :meth:`Candidate.start_values`), a thermal drift refits well enough to take
+    the top from the truth in 6 of the 30 cases of the acceptance pool: one cut does
+    not tell them apart (docs/methods/diagnosis.md, "Where a refit starts")."""
     ranked = list(ranked)
     close = [c for c in ranked[:CHECK_TOP] if c.bic - ranked[0].bic < CHECK_BIC]
     for idx, top in enumerate(close):

@@ -16,6 +16,7 @@ from compensation.diagnose.candidates import (
     Candidate,
     candidate_names,
     check_best,
+    fit_candidate,
     rank_candidates,
 )
 from compensation.diagnose.contact import ContactMap, Prediction, contact_map, hint_key, predict
@@ -112,6 +113,25 @@ class Diagnosis:
     def subset(self) -> bool:
         """Whether the arrays hold a spread subset of the valid points."""
         return self.valid_points > self.residual.size
+
+    def start_for(self, name: str) -> dict[tuple[str, str], float] | None:
+        """Where the refit of the model with effect ``name`` added starts
+        (``diagnose(..., start=)``): this diagnosis's fit of it as a candidate, made here on
+        its contact map when it was not ranked (no systematic residual, or not asked
+        for); None without a contact map. A time constant then starts where the residual
+        puts it: from its default, with no drift yet, it is not seen at all."""
+        for c in self.candidates:
+            if c.name == name:
+                return c.start_values()
+        cmap, noise = self.internals.get("contact_map"), self.internals.get("noise")
+        if cmap is None or noise is None or "free" not in self.internals:
+            return None
+        cls = self.model.effect_class(name)
+        Xf, lo_f, hi_f = self.internals["free"]
+        rng = np.random.default_rng(0)  # the blind starts, as in the ranking
+        _, fit = fit_candidate(cls, cmap, self.residual, Xf, lo_f, hi_f, noise, rng)
+        theta = fit.coef_[: len(cls.params)]
+        return {(name, p.name): float(theta[i]) for i, p in enumerate(cls.params)}
 
     def summary(self) -> dict:
         """JSON-ready figures (no per-point arrays)."""
@@ -258,13 +278,17 @@ def _free_bounds(effects, free):
     return lo.reshape(-1), hi.reshape(-1)
 
 
-def fit_model(part, cell, model, program, dexels, cache, obs, noise, refine, say) -> ModelFit:
+def fit_model(
+    part, cell, model, program, dexels, cache, obs, noise, refine, say, start=None
+) -> ModelFit:
     """The model's prediction, its "fit" parameters refined by up to ``refine`` full
-    re-simulations: Gauss-Newton through the contact map; a step that makes the full
+    re-simulations: Gauss-Newton through the contact map from ``start`` ({(effect, param):
+    value}; the rest from the effects' defaults); a step that makes the full
     simulation fit worse is halved, at most three times, and the best iterate is kept.
     Predictions and generating samples are kept in ``cache``."""
     y, uv = obs.y, obs.uv
-    current, best, halvings, it = model, None, 0, 0
+    current = model.with_values(start) if start else model
+    best, halvings, it = None, 0, 0
     while True:
         say(f"predict the model ({it + 1})")
         effects = build_effects(current, part, cell)
@@ -359,6 +383,7 @@ def diagnose(
     measurement=None,
     cache: dict | None = None,
     check_top: bool = True,
+    start: dict | None = None,
 ) -> Diagnosis:
     """Compare ``model`` with the measured ``points`` (a PointSet) of ``part`` cut in
     ``cell`` and rank the candidate effects the model lacks (default: every repeatable
@@ -367,8 +392,10 @@ def diagnose(
     fitted values of the model's "fit" parameters; ``measurement``: a ready
     :class:`metrology.report.Measurement` of the points; ``cache``: predictions, the datum
     frame's covariance and generating samples kept between calls on the same inputs;
-    ``check_top``: refit the best candidates through the full simulation. ``progress``
-    takes messages."""
+    ``check_top``: refit the best candidates through the full simulation; ``start``:
+    {(effect, param): value} where the refit of the model's "fit" parameters starts
+    (default: the effects' defaults; :meth:`Diagnosis.start_for` gives an added effect's).
+    ``progress`` takes messages."""
     say = progress or (lambda _msg: None)
     laps = _Laps()
     say("align and decompose the measurement")
@@ -379,7 +406,7 @@ def diagnose(
     laps.lap("program")
     sigma_w, P = point_noise(part, cell, model, program, dexels, cache, obs.m, obs.x_s, obs.n_s)
     noise = noise_covariance(sigma_w, obs.frame_rows, obs.frame_cov, P)
-    fit = fit_model(part, cell, model, program, dexels, cache, obs, noise, refine, say)
+    fit = fit_model(part, cell, model, program, dexels, cache, obs, noise, refine, say, start)
     laps.lap("predict")
     cmp = compare(obs, fit, noise)
     laps.lap("compare")
@@ -474,5 +501,6 @@ def _assemble(model, obs, fit, cmp, noise, found, timings) -> Diagnosis:
             "noise": noise,
             "prediction": fit.prediction,
             "effects": fit.effects,
+            "free": (fit.Xf, fit.lo_f, fit.hi_f),
         },
     )

@@ -39,12 +39,19 @@ class Refit:
 def add_and_refit(part, cell, points, model: Model, add, **kw) -> Refit:
     """Diagnose ``model``, then the model with each effect of ``add`` added in turn (all
     its parameters "fit", jointly with the model's), each refitted through full
-    re-simulation: how the error falls step by step."""
+    re-simulation: how the error falls step by step. An added effect's refit starts from
+    its fit in the step before (:meth:`~compensation.diagnose.candidates.Candidate.
+    start_values`) when that step ranked it, otherwise from its defaults."""
     program = kw.pop("program", None) or nominal_program(part, cell)
     meas = kw.pop("measurement", None) or measure(part, points)
     steps = [diagnose(part, cell, points, model, program=program, measurement=meas, **kw)]
     current = model
     for name in add:
         current = current.with_effect(name)
-        steps.append(diagnose(part, cell, points, current, program=program, measurement=meas, **kw))
+        start = steps[-1].start_for(name)
+        steps.append(
+            diagnose(
+                part, cell, points, current, program=program, measurement=meas, start=start, **kw
+            )
+        )
     return Refit(tuple(steps), tuple(add))
