@@ -8,7 +8,11 @@ pure function in memory, keyed by a digest of its pickled arguments, so equal in
 content, not only the same objects) give the result computed first.
 
 Contract: the function's result depends on its arguments only (no clock, no global state
-that changes between calls), and its arguments and result pickle. Arguments that do not
+that changes between calls), and its arguments and result pickle. What an object keeps in
+its ``functools.cached_property`` attributes (a B-spline's basis, a robot's work buffer
+and its last joint paths' kinematics) is left out of the key and of the stored result:
+it is derived from the rest, and an object that has been used must give the key it gave
+before. Arguments that do not
 pickle (a lambda, an open file) make the call compute as usual. Every call returns its own
 copy (unpickled from the stored bytes), so a caller that changes its result in place
 changes nothing for the next caller. Exceptions are not stored: a call that raised
@@ -20,11 +24,45 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import pickle
 import threading
 from collections import OrderedDict
 
 __all__ = ["memoized"]
+
+_CACHED: dict[type, frozenset[str]] = {}
+
+
+def _cached_names(cls: type) -> frozenset[str]:
+    names = _CACHED.get(cls)
+    if names is None:
+        names = _CACHED[cls] = frozenset(
+            k
+            for klass in cls.__mro__
+            for k, v in vars(klass).items()
+            if isinstance(v, functools.cached_property)
+        )
+    return names
+
+
+class _Pickler(pickle.Pickler):
+    """Pickles objects without their cached properties (see the module docstring)."""
+
+    def reducer_override(self, obj):
+        cached = _cached_names(type(obj))
+        if not cached or not any(k in getattr(obj, "__dict__", ()) for k in cached):
+            return NotImplemented
+        rv = obj.__reduce_ex__(pickle.HIGHEST_PROTOCOL)
+        if not isinstance(rv, tuple) or len(rv) < 3 or not isinstance(rv[2], dict):
+            return NotImplemented
+        return (*rv[:2], {k: v for k, v in rv[2].items() if k not in cached}, *rv[3:])
+
+
+def _dumps(obj) -> bytes:
+    buf = io.BytesIO()
+    _Pickler(buf, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+    return buf.getvalue()
 
 
 def memoized(maxsize: int = 64, max_bytes: int = 64 << 20):
@@ -40,7 +78,7 @@ def memoized(maxsize: int = 64, max_bytes: int = 64 << 20):
         @functools.wraps(f)
         def wrapper(*args, **kwargs):
             try:
-                blob = pickle.dumps((args, kwargs), protocol=pickle.HIGHEST_PROTOCOL)
+                blob = _dumps((args, kwargs))
             except (pickle.PicklingError, TypeError, AttributeError):
                 return f(*args, **kwargs)
             key = hashlib.sha256(blob).digest()
@@ -52,7 +90,7 @@ def memoized(maxsize: int = 64, max_bytes: int = 64 << 20):
                 return pickle.loads(hit)
             value = f(*args, **kwargs)
             try:
-                kept = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+                kept = _dumps(value)
             except (pickle.PicklingError, TypeError, AttributeError):
                 return value
             if len(kept) > max_bytes // 4:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -127,10 +127,16 @@ def plan_tool_path(
     starts the fit from a given axis surface (the path that was cut, for an incremental
     compensation) instead of the design's offset rulings, and ``leads_of`` keeps the entry
     and exit of those CL poses (see :func:`cam.cl.cutter_locations`). The
-    result is memoised (:mod:`cam.memo`): the same part and options give the path planned
-    first, its warnings (:class:`cam.toolpath.ToolPathWarning`) issued again."""
+    result is memoised (:mod:`cam.memo`) on what the path depends on (the surface, the
+    tool, the cutting data and the options, not the part's name, datums or file): an
+    equal part gives the path planned first, as this part's, its warnings
+    (:class:`cam.toolpath.ToolPathWarning`) issued again."""
+    if not isinstance(part.surface, RuledSurface):
+        raise ToolPathError("flank-milling paths need a ruled design surface")
     tp = _plan_tool_path(
-        part,
+        part.surface,
+        part.tool,
+        part.cutting,
         grid,
         check_grid,
         chord_tol,
@@ -145,12 +151,14 @@ def plan_tool_path(
     )
     for msg in tp.warnings:
         warnings.warn(msg, ToolPathWarning, stacklevel=2)
-    return tp
+    return replace(tp, part=part)
 
 
 @memoized()
 def _plan_tool_path(
-    part,
+    design,
+    tool,
+    cutting,
     grid,
     check_grid,
     chord_tol,
@@ -163,16 +171,13 @@ def _plan_tool_path(
     initial_axis,
     leads_of,
 ) -> ToolPath:
-    """The work of :func:`plan_tool_path`, its warnings left to it."""
-    design = part.surface
-    if not isinstance(design, RuledSurface):
-        raise ToolPathError("flank-milling paths need a ruled design surface")
-    R, L = part.tool.radius, part.tool.flute_length
+    """The work of :func:`plan_tool_path` (its ``part`` None), its warnings left to it."""
+    R, L = tool.radius, tool.flute_length
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     found = check_design(design, R, L)
     initial = (
-        initial_axis_surface(design, R, part.cutting.tip_curve, degree, knots)
+        initial_axis_surface(design, R, cutting.tip_curve, degree, knots)
         if initial_axis is None
         else initial_axis
     )
@@ -181,15 +186,15 @@ def _plan_tool_path(
     times["fit"] = time.perf_counter() - t0
     if fit.status != "converged":
         found.append(f"the tool-axis fit did not converge: {fit.message}")
-    tip_edge, _, _ = tip_and_top(design, part.cutting.tip_curve)
-    reverse = _direction_reversed(fit.axis, design, part.cutting.mode)
+    tip_edge, _, _ = tip_and_top(design, cutting.tip_curve)
+    reverse = _direction_reversed(fit.axis, design, cutting.mode)
 
     def path(axis):
         return cutter_locations(
             axis,
             tip_edge,
             R,
-            part.cutting.feed,
+            cutting.feed,
             chord_tol=chord_tol,
             overrun=overrun,
             reverse=reverse,
@@ -205,7 +210,7 @@ def _plan_tool_path(
     cl0 = path(initial)
     check0 = envelope_check(cl0.tip, cl0.axis, design, R, L, check_grid)
     times = {k: round(v, 3) for k, v in times.items()}
-    return ToolPath(part, initial, fit, cl, check, check0, tuple(found), times)
+    return ToolPath(None, initial, fit, cl, check, check0, tuple(found), times)
 
 
 def _plot(tp: ToolPath) -> bytes:

@@ -3,7 +3,8 @@ own copy; the memoised pipeline steps give what the plain functions give, bit fo
 
 from __future__ import annotations
 
-import pickle
+import dataclasses
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +58,32 @@ def test_exceptions_and_unpicklable_arguments_are_computed_every_time():
     assert len(calls) == 4
 
 
+class Lazy:
+    def __init__(self, x):
+        self.x = np.asarray(x, float)
+
+    @functools.cached_property
+    def doubled(self):
+        return 2 * self.x
+
+
+def test_an_object_used_in_between_gives_the_same_key():
+    """What a cached property holds is derived: an argument whose cache was filled after
+    the first call is still the same argument (a used robot, a B-spline's basis)."""
+    calls = []
+
+    @memoized()
+    def f(obj):
+        calls.append(1)
+        return obj.doubled.sum()  # fills the cache of the caller's object
+
+    a = Lazy([1.0, 2.0])
+    assert f(a) == 6.0 and "doubled" in vars(a)
+    assert f(a) == 6.0 and f(Lazy([1.0, 2.0])) == 6.0
+    assert len(calls) == 1
+    assert f(Lazy([1.0, 3.0])) == 8.0 and len(calls) == 2
+
+
 def test_the_store_keeps_the_last_calls_within_its_budget():
     f, calls = _counted(maxsize=2)
     for x in (1.0, 2.0, 3.0):
@@ -86,7 +113,10 @@ def test_a_memoised_path_is_the_plain_planning_bit_for_bit_and_warns_again():
         with pytest.warns(ToolPathWarning, match="did not converge"):
             paths.append(plan_tool_path(part, max_iter=2, check_grid=(20, 5)))
     plain = _plan_tool_path.uncached(
-        part, (20, 10), (20, 5), 1e-3, 0.1, 1e-4, 2, None, None, None, None, None
+        part.surface,
+        part.tool,
+        part.cutting,
+        *((20, 10), (20, 5), 1e-3, 0.1, 1e-4, 2, None, None, None, None, None),
     )
     for tp in paths:
         assert np.array_equal(tp.cl.tip, plain.cl.tip)
@@ -94,8 +124,17 @@ def test_a_memoised_path_is_the_plain_planning_bit_for_bit_and_warns_again():
         assert np.array_equal(tp.fit.residuals, plain.fit.residuals)
         assert tp.warnings == plain.warnings
     assert paths[0].cl.tip is not paths[1].cl.tip
-    # Bit for bit as a whole, up to the planning's own clock readings.
-    strip = lambda tp: pickle.dumps(  # noqa: E731
-        (tp.cl, tp.fit.residuals, tp.check.max_abs, tp.initial_check.max_abs)
-    )
-    assert strip(paths[1]) == strip(plain)
+    # Another part of the same geometry (its name and file aside) shares the path, as its own.
+    other = dataclasses.replace(part, name="another name", path=None)
+    with pytest.warns(ToolPathWarning, match="did not converge"):
+        mine = plan_tool_path(other, max_iter=2, check_grid=(20, 5))
+    assert mine.part is other and np.array_equal(mine.cl.tip, plain.cl.tip)
+    assert mine.seconds == paths[0].seconds  # the clock readings of the first planning
+    assert paths[0].part is part
+    # Every array of the CL poses and of both envelope checks, bit for bit.
+    for name in ("cl", "check", "initial_check"):
+        for f in dataclasses.fields(getattr(plain, name)):
+            want = getattr(getattr(plain, name), f.name)
+            if isinstance(want, np.ndarray):
+                got = getattr(getattr(paths[1], name), f.name)
+                assert np.array_equal(got, want, equal_nan=True), (name, f.name)

@@ -84,7 +84,11 @@ fi
 stamp="$venv/.robomill-installed"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "robomill set-up: installing robomill and its test extras into $venv"
-  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip
+  # The build backend goes into the venv (pyproject.toml's [build-system] requires) and
+  # robomill is built without an isolated build environment: pip set one up for every
+  # install, 8 of its 10 s for the editable build alone.
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip \
+    'setuptools>=77' wheel
   # --no-compile, then compileall on every core: pip compiles one module at a time (35 of
   # the 80 s of this install). The byte code is compiled here rather than on first import
   # because with PYTHONDONTWRITEBYTECODE set (as on some CI machines) it never is, and
@@ -92,7 +96,8 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   # stack again (17 s against 6.8 s to import it, measured side by side). The wheels' own
   # test suites are left out (half the files, never imported); a file that does not
   # compile, as some wheels ship, only stays uncompiled.
-  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-compile -e '.[test]'
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-compile \
+    --no-build-isolation -e '.[test]'
   site=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_path("purelib"))')
   "$venv/bin/python" -m compileall -q -j 0 -x '/(tests?|_?examples?|benchmarks?)/' "$site" \
     cam compensation metrology robotprog web >/dev/null || true
