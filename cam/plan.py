@@ -13,6 +13,7 @@ import time
 import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -131,58 +132,31 @@ def plan_tool_path(
     tool, the cutting data and the options, not the part's name, datums or file): an
     equal part gives the path planned first, as this part's, its warnings
     (:class:`cam.toolpath.ToolPathWarning`) issued again."""
+    options = {k: v for k, v in locals().items() if k != "part"}  # the keywords, in order
     if not isinstance(part.surface, RuledSurface):
         raise ToolPathError("flank-milling paths need a ruled design surface")
-    tp = _plan_tool_path(
-        part.surface,
-        part.tool,
-        part.cutting,
-        grid,
-        check_grid,
-        chord_tol,
-        overrun,
-        tol,
-        max_iter,
-        degree,
-        knots,
-        targets,
-        initial_axis,
-        leads_of,
-    )
+    tp = _plan_tool_path(part.surface, part.tool, part.cutting, **options)
     for msg in tp.warnings:
         warnings.warn(msg, ToolPathWarning, stacklevel=2)
     return replace(tp, part=part)
 
 
 @memoized()
-def _plan_tool_path(
-    design,
-    tool,
-    cutting,
-    grid,
-    check_grid,
-    chord_tol,
-    overrun,
-    tol,
-    max_iter,
-    degree,
-    knots,
-    targets,
-    initial_axis,
-    leads_of,
-) -> ToolPath:
-    """The work of :func:`plan_tool_path` (its ``part`` None), its warnings left to it."""
+def _plan_tool_path(design, tool, cutting, **options) -> ToolPath:
+    """The work of :func:`plan_tool_path` (its ``part`` None), its warnings left to it;
+    ``options`` its keyword arguments."""
+    o = SimpleNamespace(**options)
     R, L = tool.radius, tool.flute_length
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     found = check_design(design, R, L)
     initial = (
-        initial_axis_surface(design, R, cutting.tip_curve, degree, knots)
-        if initial_axis is None
-        else initial_axis
+        initial_axis_surface(design, R, cutting.tip_curve, o.degree, o.knots)
+        if o.initial_axis is None
+        else o.initial_axis
     )
-    points = design_grid(design, *grid) if targets is None else np.asarray(targets, float)
-    fit = fit_tool_axis_surface(points, R, initial, tol=tol, max_iter=max_iter)
+    points = design_grid(design, *o.grid) if o.targets is None else np.asarray(o.targets, float)
+    fit = fit_tool_axis_surface(points, R, initial, tol=o.tol, max_iter=o.max_iter)
     times["fit"] = time.perf_counter() - t0
     if fit.status != "converged":
         found.append(f"the tool-axis fit did not converge: {fit.message}")
@@ -195,20 +169,20 @@ def _plan_tool_path(
             tip_edge,
             R,
             cutting.feed,
-            chord_tol=chord_tol,
-            overrun=overrun,
+            chord_tol=o.chord_tol,
+            overrun=o.overrun,
             reverse=reverse,
-            leads_of=leads_of,
+            leads_of=o.leads_of,
         )
 
     t0 = time.perf_counter()
     cl = path(fit.axis)
     times["cl"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    check = envelope_check(cl.tip, cl.axis, design, R, L, check_grid)
+    check = envelope_check(cl.tip, cl.axis, design, R, L, o.check_grid)
     times["check"] = time.perf_counter() - t0
     cl0 = path(initial)
-    check0 = envelope_check(cl0.tip, cl0.axis, design, R, L, check_grid)
+    check0 = envelope_check(cl0.tip, cl0.axis, design, R, L, o.check_grid)
     times = {k: round(v, 3) for k, v in times.items()}
     return ToolPath(None, initial, fit, cl, check, check0, tuple(found), times)
 

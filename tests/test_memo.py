@@ -116,7 +116,9 @@ def test_a_memoised_path_is_the_plain_planning_bit_for_bit_and_warns_again():
         part.surface,
         part.tool,
         part.cutting,
-        *((20, 10), (20, 5), 1e-3, 0.1, 1e-4, 2, None, None, None, None, None),
+        **dict(grid=(20, 10), check_grid=(20, 5), chord_tol=1e-3, overrun=0.1, tol=1e-4),
+        **dict(max_iter=2, degree=None, knots=None, targets=None, initial_axis=None),
+        leads_of=None,
     )
     for tp in paths:
         assert np.array_equal(tp.cl.tip, plain.cl.tip)
