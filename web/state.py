@@ -462,7 +462,7 @@ class Workspace:
                 self._fail("load a model first")
             if name in self.model.effects:
                 self._fail(f"{name} is already in the model")
-            # The refit starts from the candidate's fit in the diagnosis that ranked it.
+            # The refit starts from the effect's fit in the diagnosis before (start_for).
             before = self.diagnosis
             start_for = getattr(before, "start_for", None)
             start = start_for(name) if start_for is not None else None

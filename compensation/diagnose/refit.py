@@ -40,8 +40,8 @@ def add_and_refit(part, cell, points, model: Model, add, **kw) -> Refit:
     """Diagnose ``model``, then the model with each effect of ``add`` added in turn (all
     its parameters "fit", jointly with the model's), each refitted through full
     re-simulation: how the error falls step by step. An added effect's refit starts from
-    its fit in the step before (:meth:`~compensation.diagnose.candidates.Candidate.
-    start_values`) when that step ranked it, otherwise from its defaults."""
+    its fit in the step before (:meth:`Diagnosis.start_for`: the ranking's, or one made on
+    that step's contact map), the model's own parameters from their defaults."""
     program = kw.pop("program", None) or nominal_program(part, cell)
     meas = kw.pop("measurement", None) or measure(part, points)
     steps = [diagnose(part, cell, points, model, program=program, measurement=meas, **kw)]
