@@ -126,7 +126,7 @@ def measure(
     idx = points.select(FEATURE_SURFACE)
     centres = se3.apply(T, points.xyz[idx])
     fp = signed_distance(part.surface, centres)
-    error = fp.distance - points.probe_radius
+    error = fp.signed - points.probe_radius  # NaN where an edge holds the foot point
     valid = np.isfinite(error)
     # The weights are built once; a later pass restricts them to the points kept and starts
     # from the knots the last pass ended with (removing gross outliers raises the residuals'

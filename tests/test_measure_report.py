@@ -65,6 +65,41 @@ def test_fine_frame_absorbs_the_offset_that_the_datum_frame_keeps(simulated):
     assert abs(np.mean(fine.error[fine.valid])) < 0.5 * abs(truth_mean)
 
 
+def test_contact_points_without_a_probe_radius_keep_the_sign_of_the_error(simulated):
+    """The same cut given as ball centres (radius r) and as the contact points c - r n
+    (radius 0): the errors agree, overcuts negative in both. Beyond the surface's edge a
+    foot point has no signed distance: its error is NaN and it is not decomposed."""
+    import dataclasses
+
+    part, _, out, _ = simulated
+    pts = load_points(out / "points.csv")
+    ref = measure(part, pts, frame="fine")
+    R = ref.T_part_tracker[:3, :3]
+    n_tracker = part.surface.normals(ref.u, ref.v) @ R  # part-frame normals in the tracker
+    xyz = pts.xyz.copy()
+    idx = pts.select("surface")
+    xyz[idx] -= pts.probe_radius * n_tracker
+    Rc = ref.alignment.coarse.T_part_tracker[:3, :3]
+    for d in part.datums:  # ball centres off a datum face lie along its outward normal
+        on = np.array([f == f"datum_{d.name}" for f in pts.features])
+        xyz[on] -= pts.probe_radius * (d.normal @ Rc)
+    contact = dataclasses.replace(pts, xyz=xyz, probe_radius=0.0)
+    m = measure(part, contact, frame="fine")
+    ok = ref.valid & m.valid
+    assert ok.sum() > 0.9 * ref.valid.sum()
+    assert (ref.error[ok] < 0).sum() > 0.2 * ok.sum()  # a best fit: many overcuts
+    np.testing.assert_allclose(m.error[ok], ref.error[ok], atol=2e-4)
+    # A point carried 5 mm past the surface's end in u has its foot point on that edge.
+    (u0, u1), _ = part.surface.domain
+    j = int(np.argmax(np.where(ref.valid, ref.u, -np.inf)))
+    S = part.surface.derivatives(np.array([u1]), np.array([ref.v[j]]))
+    beyond = xyz.copy()
+    tangent = S.Su[0] / np.linalg.norm(S.Su[0])
+    beyond[idx[j]] += 5.0 * (tangent @ R)
+    b = measure(part, dataclasses.replace(contact, xyz=beyond), frame="fine")
+    assert np.isnan(b.error[j]) and not b.valid[j]
+
+
 def test_measure_report_cli_writes_its_files_and_leaves_the_input(simulated, tmp_path):
     _, _, out, part_file = simulated
     src = out / "points.csv"
