@@ -270,6 +270,32 @@ def _scan(root: Path) -> dict[str, tuple[int, int]]:
     return found
 
 
+def _open_lock(path: Path) -> int | None:
+    """A descriptor of an existing lock file, or None (none there, or not ours to read)."""
+    try:
+        return os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+
+
+def _try_flock(fd: int, kind: int) -> bool:
+    """Whether ``kind`` (LOCK_EX or LOCK_SH) was taken on ``fd`` without waiting."""
+    try:
+        fcntl.flock(fd, kind | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    return True
+
+
+def _locks_below(root: Path) -> list[Path]:
+    """The lock files of the output folders under ``root`` (not its own)."""
+    return [
+        Path(folder) / LOCK_NAME
+        for folder, _dirs, files in os.walk(root)
+        if LOCK_NAME in files and Path(folder) != root
+    ]
+
+
 def _recorded(root: Path) -> tuple[set[tuple[str, int, int]], list[tuple[str, int]]]:
     """What the manifests under ``root`` (its own and those of guards on its subfolders)
     record: (path relative to root, size, mtime_ns) of each file, and (folder relative to
@@ -320,7 +346,7 @@ class OutputFolder:
         self.path = Path(path)
         self.command = command
         self.rule = WriteRule(self.path, tuple(inputs))
-        self._fd: int | None = None
+        self._fds: list[int] = []  # the tree's lock descriptors this guard holds
         self._outer: WriteRule | None = None
         self._before: dict[str, tuple[int, int]] = {}
 
@@ -389,29 +415,51 @@ class OutputFolder:
             ) from None
 
     def _lock(self) -> None:
+        """Lock the folder's tree: the folder exclusively, a shared hold on the lock of
+        every robomill output folder above it (a run there holds it exclusively, so one of
+        the two is refused), and no run may hold a folder below it."""
         try:
             fd = os.open(self.root / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666)
         except OSError as exc:
             raise self._fail(
                 f"cannot write the output folder ({exc.strerror or type(exc).__name__})"
             ) from None
+        self._fds = [fd]
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            raise self._fail(
-                "output folder is in use by another robomill run (wait for it to end, or "
-                "choose another output folder with -o)"
-            ) from None
-        self._fd = fd
+            if not _try_flock(fd, fcntl.LOCK_EX):
+                raise self._fail(
+                    "output folder is in use by another robomill run (wait for it to end, "
+                    "or choose another output folder with -o)"
+                )
+            for above in self.root.parents:
+                held = _open_lock(above / LOCK_NAME)
+                if held is None:
+                    continue
+                self._fds.append(held)
+                if not _try_flock(held, fcntl.LOCK_SH):
+                    raise self._fail(
+                        f"lies inside {_shown(above)}/, the output folder of another robomill "
+                        "run (wait for it to end, or choose another output folder with -o)"
+                    )
+            for below in _locks_below(self.root):
+                probe = _open_lock(below)
+                if probe is None:
+                    continue
+                free = _try_flock(probe, fcntl.LOCK_SH)
+                os.close(probe)  # closing drops the probe's hold
+                if not free:
+                    raise self._fail(
+                        f"holds {_shown(below.parent)}/, the output folder of another robomill "
+                        "run (wait for it to end, or choose another output folder with -o)"
+                    )
+        except BaseException:
+            self._unlock()
+            raise
 
     def _unlock(self) -> None:
-        if self._fd is not None:
-            try:
-                fcntl.flock(self._fd, fcntl.LOCK_UN)
-            finally:
-                os.close(self._fd)
-                self._fd = None
+        fds, self._fds = self._fds, []
+        for fd in fds:
+            os.close(fd)  # closing the descriptor releases its flock
 
     def _refuse_foreign(self) -> None:
         now = _scan(self.root)

@@ -291,6 +291,49 @@ def test_an_output_folder_in_use_is_refused(tmp_path):
     assert _run(["part-info", XIONG, "-o", out]).exit_code == 0  # released: fine again
 
 
+_HOLD = (
+    "import sys, time; from cam.outdir import OutputFolder\n"
+    "with OutputFolder(sys.argv[1], command='hold'):\n"
+    "    print('held', flush=True)\n"
+    "    sys.stdin.read()\n"
+)
+
+
+@pytest.mark.parametrize(
+    ("held", "asked", "needle"), [("out", "out/sub", "lies inside"), ("out/sub", "out", "holds")]
+)
+def test_a_run_in_a_folder_above_or_below_another_runs_is_refused(tmp_path, held, asked, needle):
+    """The lock covers the folder's tree: a second run may not write into a folder that
+    lies inside another run's, nor into one that holds another run's folder. The holder
+    is a separate process; the refused run names the other run's folder."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HOLD, str(tmp_path / held)],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        res = _run(["part-info", XIONG, "-o", tmp_path / asked])
+        line = _one_error_line(res, needle, "another robomill run")
+        assert str(tmp_path / held) in line
+        assert not (tmp_path / asked / "xiong2020-blade").exists()
+        # A sibling of the held folder is free.
+        assert _run(["part-info", XIONG, "-o", tmp_path / "other"]).exit_code == 0
+    finally:
+        proc.communicate("", timeout=30)
+    assert proc.returncode == 0
+    assert _run(["part-info", XIONG, "-o", tmp_path / asked]).exit_code == 0  # released
+
+
+def test_two_guards_of_one_process_on_nested_folders_share_the_run(tmp_path):
+    """Nested guards of one run (a command and its per-part folders) take no second lock."""
+    with OutputFolder(tmp_path / "out"), OutputFolder(tmp_path / "out" / "part"):
+        atomic.write_text(tmp_path / "out" / "part" / "a.txt", "a\n")
+    assert (tmp_path / "out" / "part" / "a.txt").read_text() == "a\n"
+
+
 @pytest.mark.parametrize(("mask", "mode"), [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
 def test_output_files_follow_the_umask(tmp_path, mask, mode):
     old = os.umask(mask)

@@ -501,6 +501,29 @@ def test_compensate_and_export_without_a_world(loaded):
     assert np.allclose(cl.tip, ws.pending[0].path.cl.tip, atol=1e-6)
 
 
+def test_a_workspace_used_as_a_library_guards_its_output_folder(data, tmp_path):
+    """Without ``robomill ui`` around it, a workspace still refuses an output folder that
+    holds a file robomill did not write (and leaves that file alone)."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine\n")
+    ws = Workspace([SAMPLES, data], out, diagnosis=FakeBackend(), background=False)
+    assert ws.load(
+        part="samples/xiong2020-blade/part.toml",
+        cell="samples/cells/kr210-flank.toml",
+        points=f"{data.name}/measured/blade.csv",
+    ), ws.error
+    assert ws.compensate(), ws.error
+    assert ws.export() == []
+    assert "robomill did not write" in ws.error and "notes.txt" in ws.error
+    assert (out / "notes.txt").read_text() == "mine\n"
+    assert sorted(p.name for p in out.iterdir()) == [".robomill.lock", "notes.txt"]
+    (out / "notes.txt").unlink()
+    files = ws.export()
+    assert ws.error is None and files, ws.error
+    assert all(p.is_relative_to(out) for p in files)
+
+
 # --- the server -------------------------------------------------------------------------
 
 

@@ -367,12 +367,23 @@ class Workspace:
             self._simulate(self.program, 0)
         self._notify("points")
 
+    def _writing(self):
+        """The output-folder guard of one writing action (:class:`cam.outdir.OutputFolder`
+        on :attr:`out_dir`, the chosen files its inputs): inside ``robomill ui``'s own guard
+        it only protects them; a workspace used as a library gets the lock, the refusal of
+        foreign files and the checked writes that every command has."""
+        from cam.outdir import OutputFolder
+
+        inputs = [p for p in vars(self.sources).values() if p is not None]
+        return OutputFolder(self.out_dir, inputs=inputs, command="ui")
+
     def _simulate(self, program, k: int) -> None:
         """Cut and probe a fresh blank with ``program`` in the world (cut k), its points
         in the output folder (:func:`web.pipeline.simulate_cut`)."""
-        sim, self.points_file = pipeline.simulate_cut(
-            self.part, self.cell, self.world, program, k, self.out_dir, self.sources, self._say
-        )
+        with self._writing():
+            sim, self.points_file = pipeline.simulate_cut(
+                self.part, self.cell, self.world, program, k, self.out_dir, self.sources, self._say
+            )
         self.simulation, self.points = sim, sim.points
         self.refresh_files()
 
@@ -555,9 +566,9 @@ class Workspace:
             self._say("writing the program and the reports", 0.7)
             out = self.out_dir / self.part.file_name / "ui-export"
             source = self.label(self.points_file) if self.points_file else "simulated"
-            files = pipeline.write_export(
-                out, self.part, self.measurement, planned, source, self.tolerance, self.iterations
-            )
+            m, tol, iterations = self.measurement, self.tolerance, self.iterations
+            with self._writing():
+                files = pipeline.write_export(out, self.part, m, planned, source, tol, iterations)
             self.exported = files
             self.refresh_files()
             self._notify("export")
