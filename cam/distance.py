@@ -158,19 +158,24 @@ def _kdtree_starts(
 
 def _newton(
     surface: Surface, P: np.ndarray, u: np.ndarray, v: np.ndarray, gtol: float, max_iter: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Minimise |S(u, v) - P|^2 over the parameter box from (u, v); all arrays (n,)."""
+) -> tuple[np.ndarray, ...]:
+    """Minimise |S(u, v) - P|^2 over the parameter box from (u, v); all arrays (n,).
+
+    Returns u, v, converged, iterations and S, S_u, S_v (n, 3) at the final (u, v): the
+    derivatives of a point's last iteration, which its final (u, v) are (no step follows)."""
     (u_lo, u_hi), (v_lo, v_hi) = surface.domain
     u, v = u.copy(), v.copy()
     n = u.size
     converged = np.zeros(n, dtype=bool)
     iters = np.zeros(n, dtype=int)
+    S_end, Su_end, Sv_end = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     active = np.arange(n)
     for it in range(max_iter + 1):
         if active.size == 0:
             break
         uu, vv, p = u[active], v[active], P[active]
         d = surface.derivatives(uu, vv)
+        S_end[active], Su_end[active], Sv_end[active] = d.S, d.Su, d.Sv
         r = d.S - p
         gu = np.einsum("ij,ij->i", d.Su, r)
         gv = np.einsum("ij,ij->i", d.Sv, r)
@@ -228,7 +233,7 @@ def _newton(
             if pending.size == 0:
                 break
             step[pending] *= 0.5
-    return u, v, converged, iters
+    return u, v, converged, iters, S_end, Su_end, Sv_end
 
 
 def signed_distance(
@@ -311,8 +316,9 @@ def _solve_chunk(surface, X, U0, V0, gtol, max_iter, boundary_tol) -> FootPoints
     n, m = U0.shape
     used = np.isfinite(U0)
     rows, cols = np.nonzero(used)
-    u, v, conv, iters = _newton(surface, X[rows], U0[rows, cols], V0[rows, cols], gtol, max_iter)
-    S = surface.evaluate(u, v)
+    u, v, conv, iters, S, Su, Sv = _newton(
+        surface, X[rows], U0[rows, cols], V0[rows, cols], gtol, max_iter
+    )
     f = np.einsum("ij,ij->i", S - X[rows], S - X[rows])
     # Prefer converged starts, then the smallest distance.
     key = np.full((n, m), np.inf)
@@ -321,10 +327,9 @@ def _solve_chunk(surface, X, U0, V0, gtol, max_iter, boundary_tol) -> FootPoints
     sel = np.full((n, m), -1)
     sel[rows, cols] = np.arange(rows.size)
     k = sel[np.arange(n), best]
-    u, v, conv, iters = u[k], v[k], conv[k], iters[k]
-    d = surface.derivatives(u, v)
+    u, v, conv, iters, S, Su, Sv = u[k], v[k], conv[k], iters[k], S[k], Su[k], Sv[k]
     (u_lo, u_hi), (v_lo, v_hi) = surface.domain
-    r = d.S - X
+    r = S - X
     edge = (
         (u <= u_lo) * EDGE_U0
         + (u >= u_hi) * EDGE_U1
@@ -332,22 +337,22 @@ def _solve_chunk(surface, X, U0, V0, gtol, max_iter, boundary_tol) -> FootPoints
         + (v >= v_hi) * EDGE_V1
     ).astype(np.int8)
     # Outward tangential residual at an edge: the distance would keep falling off the box.
-    tu = np.einsum("ij,ij->i", d.Su, r) / np.linalg.norm(d.Su, axis=1)
-    tv = np.einsum("ij,ij->i", d.Sv, r) / np.linalg.norm(d.Sv, axis=1)
+    tu = np.einsum("ij,ij->i", Su, r) / np.linalg.norm(Su, axis=1)
+    tv = np.einsum("ij,ij->i", Sv, r) / np.linalg.norm(Sv, axis=1)
     held = (
         ((edge & EDGE_U0) > 0) & (tu > boundary_tol)
         | ((edge & EDGE_U1) > 0) & (tu < -boundary_tol)
         | ((edge & EDGE_V0) > 0) & (tv > boundary_tol)
         | ((edge & EDGE_V1) > 0) & (tv < -boundary_tol)
     )
-    normal = unit_normals(d.Su, d.Sv, surface.outward)
-    diff = X - d.S
+    normal = unit_normals(Su, Sv, surface.outward)
+    diff = X - S
     signed = np.einsum("ij,ij->i", diff, normal)
     return FootPoints(
         points=X.copy(),
         u=u,
         v=v,
-        foot=d.S,
+        foot=S,
         normal=normal,
         distance=np.linalg.norm(diff, axis=1),
         signed=np.where(held, np.nan, signed),

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cam.outdir import safe_name
+from cam.threads import ENV_VAR as THREADS_VAR
+from cam.threads import thread_count
 from compensation.interrupts import (
     Interrupted,
     init_worker,
@@ -235,6 +237,13 @@ def _work(args):
     return compensate_file(*args)
 
 
+def _init_pool_worker(parent_pid: int, threads: int) -> None:
+    """A batch worker: :func:`init_worker`, and its share of the cores for the threads of
+    the array work (``ROBOMILL_THREADS``)."""
+    os.environ[THREADS_VAR] = str(threads)
+    init_worker(parent_pid)
+
+
 def _work_in_worker(args, rule):
     """A task in a worker process, under the parent's output-folder rule if it had one."""
     with rule if rule is not None else contextlib.nullcontext():
@@ -339,8 +348,12 @@ def _run_pool(tasks: list, workers: int, finished: Callable[[int, dict], None]) 
     # Fresh interpreters: forking a process that holds BLAS and Pinocchio threads can
     # hang; spawn costs an import per worker instead.
     ctx = multiprocessing.get_context("spawn")
+    threads = max(1, thread_count() // workers)  # the cores shared out, not multiplied
     pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=init_worker, initargs=(os.getpid(),)
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=_init_pool_worker,
+        initargs=(os.getpid(), threads),
     )
     rule = outdir.active()
     futures: dict = {}

@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from cam.errors import InputFileError
+from cam.heap import collector_paused
 from metrology.points import COORDINATE_LIMIT_MM, POINTS_HEADER, PointSet
 from metrology.rows import (
     FEATURE_REFERENCE,
@@ -327,11 +328,15 @@ def _read_table(path, columns, unit, delimiter, probe_radius, decimal, datums):
     radius = _resolve_radius(path, probe_radius, meta, required=True)
     frame = meta["frame"][0] if "frame" in meta else "tracker"
 
-    rows = list(enumerate(lines[header_no + 1 :], start=header_no + 2))  # 1-based numbers
-    rows = [(no, s) for no, s in rows if s.strip() and not s.lstrip().startswith("#")]
-    labels, features, xyz, ts, line_of = parse_rows(
-        path, rows, delim, header, cols, decimal, datums
-    )
+    with collector_paused():  # a million (line number, text) pairs, none cyclic
+        rows = [
+            (no, s)
+            for no, s in enumerate(lines[header_no + 1 :], start=header_no + 2)  # 1-based
+            if s.strip() and not s.lstrip().startswith("#")
+        ]
+        labels, features, xyz, ts, line_of = parse_rows(
+            path, rows, delim, header, cols, decimal, datums
+        )
     return (
         PointSet(
             tuple(labels),

@@ -52,6 +52,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 from scipy.stats import norm
 
+from cam.threads import ordered_map
+
 __all__ = [
     "CHUNK_ROWS",
     "DEFAULT_EXPONENT",
@@ -130,7 +132,9 @@ class SpatialWeights:
     def local_symmetric(self) -> sp.csr_array:
         """W_s = (W + W^T) / 2 in the locality order: z^T W z = z^T W_s z for every z."""
         L = self.local
-        return _int32(((L + L.T.tocsr()) * 0.5).tocsr())
+        S = _int32(sp.csr_array(L + L.T.tocsr()))
+        S.data *= 0.5  # in place: a scaled copy of 5e7 entries took a second
+        return S
 
     @cached_property
     def s0(self) -> float:
@@ -180,7 +184,10 @@ class SpatialWeights:
         sums = L.sum(axis=1)
         if not np.all(sums > 0):
             return None
-        L = _int32(sp.csr_array(sp.diags_array(1.0 / sums) @ L))
+        # Each row scaled in place (a product with a diagonal matrix took a second per 1e6
+        # rows); the column selection keeps the indices sorted.
+        L = _int32(L)
+        L.data *= np.repeat(1.0 / sums, np.diff(L.indptr))
         L.sort_indices()
         new = np.cumsum(keep) - 1  # a kept point's index among the kept
         k = min(self.neighbours, L.shape[0] - 1)
@@ -258,10 +265,12 @@ class DesignFactor:
         """(n,) the hat matrix's diagonal h_i = |row i of Q|^2 in [0, 1]: how much point i
         determines its own fitted value (row blocks of X T, never all of Q at once)."""
         X, T = self.design, self.transform
-        h = np.empty(X.shape[0])
-        for lo in range(0, X.shape[0], chunk):
+
+        def block(lo: int) -> np.ndarray:
             Q = X[lo : lo + chunk] @ T
-            h[lo : lo + chunk] = np.einsum("ij,ij->i", Q, Q)
+            return np.einsum("ij,ij->i", Q, Q)
+
+        h = np.concatenate([np.zeros(0), *ordered_map(block, range(0, X.shape[0], chunk))])
         return np.clip(h, 0.0, 1.0)
 
 
@@ -344,11 +353,11 @@ def _knn_weights(
         i, j = int(order[r]), int(order[idx[r, 1]])
         raise _coincident(i, j if j != i else int(order[idx[r, 0]]))
     # Only a point itself is at distance 0, so it comes first in its row.
-    d, idx = d[:, 1:], idx[:, 1:].astype(np.int32)
+    index = np.int32 if n * k < 2**31 - 1 else np.int64  # built with the final index type
+    d, idx = d[:, 1:], idx[:, 1:].astype(index)
     K = _power(d[:, :1] / d, exponent)
     K /= K.sum(axis=1, keepdims=True)
-    W = sp.csr_array((K.ravel(), idx.ravel(), np.arange(n + 1) * k), shape=(n, n))
-    W = _int32(W)
+    W = sp.csr_array((K.ravel(), idx.ravel(), np.arange(n + 1, dtype=index) * k), shape=(n, n))
     W.sort_indices()
     return W, order
 
@@ -484,26 +493,36 @@ def _block_products(shape, blocks, pairs) -> list[np.ndarray]:
     columns is compressed to them and multiplied dense (BLAS); with rows in a spatial order
     a block covers a few patches, so that is the usual case whatever p is. Wider blocks
     fall back to sparse products. Work O(n k^2) for k columns a block, memory O(CHUNK_ROWS k).
+    The blocks are multiplied on :func:`cam.threads.ordered_map`'s threads and added up in
+    their order, so the sums do not depend on the number of threads.
     """
     n, p = shape
     out = [np.zeros((p, p)) for _ in pairs]
-    for lo in range(0, n, CHUNK_ROWS):
-        mats = blocks(lo, min(n, lo + CHUNK_ROWS))
-        used = np.zeros(p, dtype=bool)
-        for M in mats:
-            used[M.indices] = True
-        cols = np.flatnonzero(used)
-        if cols.size > DENSE_COLUMNS:
-            for o, (i, j) in zip(out, pairs, strict=True):
-                o += (mats[i].T @ mats[j]).toarray()
-            continue
-        pos = np.zeros(p, dtype=np.int64)
-        pos[cols] = np.arange(cols.size)
-        dense = [_dense_block(M, pos, cols.size) for M in mats]
-        ix = np.ix_(cols, cols)
-        for o, (i, j) in zip(out, pairs, strict=True):
-            o[ix] += dense[i].T @ dense[j]
+    for cols, products in ordered_map(
+        lambda lo: _block_product(blocks(lo, min(n, lo + CHUNK_ROWS)), p, pairs),
+        range(0, n, CHUNK_ROWS),
+    ):
+        for o, prod in zip(out, products, strict=True):
+            if cols is None:
+                o += prod
+            else:
+                o[np.ix_(cols, cols)] += prod
     return out
+
+
+def _block_product(mats, p, pairs):
+    """(cols, [A_i^T A_j]) of one row block: the products over the columns ``cols`` the
+    block touches, or over all p (cols None) when they are too many to go dense."""
+    used = np.zeros(p, dtype=bool)
+    for M in mats:
+        used[M.indices] = True
+    cols = np.flatnonzero(used)
+    if cols.size > DENSE_COLUMNS:
+        return None, [(mats[i].T @ mats[j]).toarray() for i, j in pairs]
+    pos = np.zeros(p, dtype=np.int64)
+    pos[cols] = np.arange(cols.size)
+    dense = [_dense_block(M, pos, cols.size) for M in mats]
+    return cols, [dense[i].T @ dense[j] for i, j in pairs]
 
 
 def residual_moments(

@@ -25,6 +25,7 @@ import numpy as np
 from cam import atomic, se3
 from cam.distance import signed_distance
 from cam.errormap import draw_error_map, error_csv, error_mesh, png_bytes
+from cam.heap import collector_paused
 from cam.part import Part
 from metrology.align import AlignmentResult, align
 from metrology.decompose import Decomposition, check_memory, decompose, refit
@@ -357,19 +358,23 @@ def _histogram_png(m: Measurement, tolerance: float) -> bytes:
 
 
 def _points_csv(m: Measurement) -> str:
+    """points.csv: one row per surface point, an empty cell where a value is undefined."""
     sys_ = np.full(len(m.labels), np.nan)
     rnd = np.full(len(m.labels), np.nan)
     sys_[m.valid], rnd[m.valid] = m.decomposition.systematic, m.decomposition.random
     rejected = set(m.rejected)
+    notes = [
+        "gross outlier" if lab in rejected else ("" if ok else "on the edge")
+        for lab, ok in zip(m.labels, m.valid.tolist(), strict=True)
+    ]
+    fmt = "{}" + ",{:.6f}" * 8 + ",{}"  # Python floats: a third of the time of numpy's
     rows = ["label,x,y,z,u,v,error_mm,systematic_mm,random_mm,note"]
-    for i, lab in enumerate(m.labels):
-        note = "gross outlier" if lab in rejected else ("" if m.valid[i] else "on the edge")
-        x, y, z = m.centres[i]
-        rows.append(
-            f"{lab},{x:.6f},{y:.6f},{z:.6f},{m.u[i]:.6f},{m.v[i]:.6f},"
-            f"{m.error[i]:.6f},{sys_[i]:.6f},{rnd[i]:.6f},{note}"
-        )
-    return "\n".join(rows).replace("nan", "") + "\n"
+    with collector_paused():  # a million row lists
+        values = np.column_stack([m.centres, m.u, m.v, m.error, sys_, rnd]).tolist()
+        cells = zip(m.labels, values, notes, strict=True)
+        rows += [fmt.format(lab, *row, note) for lab, row, note in cells]
+    # A NaN is formatted "nan"; only a number cell can start with it after a comma.
+    return "\n".join(rows).replace(",nan", ",") + "\n"
 
 
 def _alignment_csv(m: Measurement) -> str:

@@ -5,7 +5,6 @@ row by row, naming the line of the first bad one). Used by :mod:`metrology.impor
 from __future__ import annotations
 
 import csv
-import gc
 import math
 import re
 from collections.abc import Sequence
@@ -13,6 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cam.errors import InputFileError
+from cam.heap import collector_paused
 
 __all__ = [
     "FEATURE_REFERENCE",
@@ -111,13 +111,8 @@ def parse_columns(rows, delim, header, cols, decimal, datums):
 def parse_rows(path, rows, delim, header, cols, decimal, datums):
     """Labels, features, xyz, t and line numbers of the data rows; InputFileError at the
     first bad row."""
-    gc_was_on = gc.isenabled()
-    gc.disable()  # millions of row lists, none cyclic: the collector's passes cost 5x the parse
-    try:
+    with collector_paused():  # millions of row lists: the collector's passes cost 5x the parse
         fast = parse_columns(rows, delim, header, cols, decimal, datums)
-    finally:
-        if gc_was_on:
-            gc.enable()
     if fast is not None:
         return fast
     n_cols = len(header)

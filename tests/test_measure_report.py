@@ -100,6 +100,28 @@ def test_contact_points_without_a_probe_radius_keep_the_sign_of_the_error(simula
     assert np.isnan(b.error[j]) and not b.valid[j]
 
 
+def test_points_csv_leaves_undefined_cells_empty_and_labels_whole(simulated):
+    """A label holding "nan" stays as it is; an undefined value is an empty cell."""
+    import csv
+    import dataclasses
+
+    from metrology.report import _points_csv
+
+    part, _, out, _ = simulated
+    pts = load_points(out / "points.csv")
+    pts = dataclasses.replace(pts, labels=tuple(f"nan{lab}" for lab in pts.labels))
+    m = measure(part, pts)
+    rows = list(csv.DictReader(_points_csv(m).splitlines()))
+    assert [r["label"] for r in rows] == list(m.labels)
+    assert all(r["label"].startswith("nan") for r in rows)
+    for r, e, ok in zip(rows, m.error, m.valid, strict=True):
+        assert (r["error_mm"] == "") == np.isnan(e)
+        if np.isfinite(e):
+            assert float(r["error_mm"]) == pytest.approx(e, abs=5e-7)
+        assert (r["systematic_mm"] == "") == (not ok)
+        assert r["note"] in ("", "gross outlier", "on the edge")
+
+
 def test_measure_report_cli_writes_its_files_and_leaves_the_input(simulated, tmp_path):
     _, _, out, part_file = simulated
     src = out / "points.csv"
