@@ -90,7 +90,7 @@ def test_contact_points_without_a_probe_radius_keep_the_sign_of_the_error(simula
     assert (ref.error[ok] < 0).sum() > 0.2 * ok.sum()  # a best fit: many overcuts
     np.testing.assert_allclose(m.error[ok], ref.error[ok], atol=2e-4)
     # A point carried 5 mm past the surface's end in u has its foot point on that edge.
-    (u0, u1), _ = part.surface.domain
+    (_, u1), _ = part.surface.domain
     j = int(np.argmax(np.where(ref.valid, ref.u, -np.inf)))
     S = part.surface.derivatives(np.array([u1]), np.array([ref.v[j]]))
     beyond = xyz.copy()

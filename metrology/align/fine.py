@@ -49,6 +49,10 @@ DOF_NAMES = ("tx", "ty", "tz", "rx", "ry", "rz")
 # finishes on all points (docs/methods/alignment.md, "Large point sets").
 SUBSET_POINTS = 50_000
 FINISH_XTOL = 1e-4  # mm: the finish on all points stops at steps below 0.1 um
+# The finish starts at a converged subset fit, where Gauss-Newton's step is sound: with the
+# usual starting damping the weakly seen direction (the surface sliding along itself, its
+# curvature a small part of diag(J^T W J)) came in over 4 evaluations of a million points.
+FINISH_DAMPING = 1e-10
 _FTOL = 1e-10  # relative cost decrease below which a solve has converged
 _MAD_TO_SIGMA = 1.482602218505602  # 1 / Phi^-1(3/4): MAD of a normal distribution -> sigma
 
@@ -207,11 +211,12 @@ def _side_jacobian(fp: FootPoints) -> np.ndarray:
     return J
 
 
-def _lm(surface, X, T, radius, E, use, delta, max_iter, xtol, start=None) -> _Solve:
+def _lm(surface, X, T, radius, E, use, delta, max_iter, xtol, start=None, lam=1e-4) -> _Solve:
     """Levenberg-Marquardt on the free twist coordinates E (6, k) from T over the fixed
-    set of points ``use`` (n,); ``start``: (fp, res) already evaluated at T. Stops when a
-    step moves no point by ``xtol`` mm, lowers the cost by less than a fraction 1e-10 of
-    it, or leaves a point of the set without a signed distance (``left``).
+    set of points ``use`` (n,); ``start``: (fp, res) already evaluated at T; ``lam``: the
+    starting damping. Stops when a step moves no point by ``xtol`` mm, lowers the cost by
+    less than a fraction 1e-10 of it, or leaves a point of the set without a signed
+    distance (``left``).
 
     The cost is sum rho(side_distance - r) over the set: the signed distance where one is
     defined, and for a point that a step pushes off the surface's edge its distance to
@@ -222,7 +227,7 @@ def _lm(surface, X, T, radius, E, use, delta, max_iter, xtol, start=None) -> _So
     the points cannot see stay damped).
     """
     fp, res = _evaluate(surface, X, T, radius) if start is None else start
-    lam, it, step_size, history = 1e-4, 0, np.inf, []
+    it, step_size, history = 0, np.inf, []
     k = E.shape[1]
     if use.sum() < max(k, 1):
         return _Solve(T, fp, res, it, False, step_size, [np.nan], "too few valid points")
@@ -380,7 +385,7 @@ def _outliers(res: np.ndarray, reject: float | None) -> np.ndarray:
     return np.isfinite(res) & (np.abs(res - np.nanmedian(res)) > reject * s)
 
 
-def _solve_rounds(surface, X, T0, start, radius, E, opts, screened=False) -> _Rounds:
+def _solve_rounds(surface, X, T0, start, radius, E, opts, screened=False, lam=1e-4) -> _Rounds:
     """Solve, then update the point set (foot points that reached or left an edge,
     outliers) and the Huber scale, until they settle. Points that make the set cycle (on
     and off an edge) are left out for good. ``start`` : (fp, res) at T0; ``opts`` : loss,
@@ -400,7 +405,7 @@ def _solve_rounds(surface, X, T0, start, radius, E, opts, screened=False) -> _Ro
         rounds += 1
         if loss == "huber" and huber_delta is None:
             delta = huber_k * max(robust_sigma(res[use]), 1e-9)
-        solve = _lm(surface, X, T, radius, E, use, delta, max_iter, xtol, start=(fp, res))
+        solve = _lm(surface, X, T, radius, E, use, delta, max_iter, xtol, (fp, res), lam)
         T, fp, res = solve.T, solve.fp, solve.res
         iterations += solve.iterations
         history += solve.history if not history else solve.history[1:]
@@ -529,7 +534,7 @@ def _finish(surface, X, first, T_eval, start, probe_radius, E, opts):
     if first is None:
         return _solve_rounds(surface, X, T_eval, start, probe_radius, E, opts)
     finish = (*opts[:-1], max(opts[-1], FINISH_XTOL))
-    fit = _solve_rounds(surface, X, T_eval, start, probe_radius, E, finish, True)
+    fit = _solve_rounds(surface, X, T_eval, start, probe_radius, E, finish, True, FINISH_DAMPING)
     return replace(
         fit,
         iterations=first.iterations + fit.iterations,
