@@ -50,6 +50,7 @@ bench: setup-test
 	$(BIN)/python -m tests.benchmarks.ident --update-docs
 	$(BIN)/python -m tests.benchmarks.ui --update-docs
 	$(BIN)/python -m tests.benchmarks.diagnose --update-docs
+	$(BIN)/python -m tests.benchmarks.part_info --update-docs
 	$(BIN)/python -m tests.benchmarks.measure_1e6 --update-docs
 	$(BIN)/python -m tests.benchmarks.batch
 

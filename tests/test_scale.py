@@ -3,7 +3,6 @@ of a dense, real-cut-like error field bounded by the data rather than by a patch
 
 from __future__ import annotations
 
-import time
 import tracemalloc
 
 import numpy as np
@@ -42,20 +41,16 @@ def _refit_part(src, n_ctrl: int, dst) -> None:
     dst.write_text("\n".join(lines) + "\n")
 
 
-def test_part_info_on_2000_control_points_per_curve_is_fast_and_small(tmp_path):
+def test_part_info_on_2000_control_points_per_curve_is_right_and_small(tmp_path):
+    """Its time (goal: under 10 s) is a benchmark's, tests/benchmarks/part_info.py."""
     big = tmp_path / "part.toml"
     _refit_part(XIONG, 2000, big)
     args = ["part-info", str(big), "-o", str(tmp_path / "out"), "--json"]
-    # CPU time, not wall time: the goal is the work's (10 s, here even with the tracing of
-    # the allocations), not the machine's load.
     tracemalloc.start()
-    t0, w0 = time.process_time(), time.perf_counter()
     res = CliRunner().invoke(main, args)
-    seconds, wall = time.process_time() - t0, time.perf_counter() - w0
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert res.exit_code == 0, res.output
-    assert seconds < 10, f"part-info took {seconds:.1f} s of CPU ({wall:.1f} s wall)"
     # Before: (points x 4 rulings per knot span) start matrices, 8.4 GB; now the sampling's.
     assert peak < 1024**3, f"peak {peak / 1024**2:.0f} MB"
     import json
