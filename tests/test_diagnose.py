@@ -618,3 +618,44 @@ def test_write_diagnosis_and_cli(tmp_path):
         ],
     )
     assert bad.exit_code == 2 and "unknown effect 'Nope'" in bad.output
+
+
+def test_rejections_that_cluster_are_named_a_failing_region_and_listed(default_cut, tmp_path):
+    """An error the model lacks, local and short-waved (+-0.12 mm in steps of a few points
+    near the start of the cut, where a periodic joint error would show), is rejected by the
+    measurement as gross outliers. The diagnosis lists every rejected point with its error
+    and names the band as a region where the model fails, in the verdict too; a cut with
+    only the world's random gross outliers names none."""
+    sim = default_cut("xiong2020-blade")
+    part, cell = sim.part, load_cell(ROOT / "samples/cells/kr210-flank.toml")
+    model = load_model(MODELS / "nominal.toml")
+    pts = sim.points
+    m0 = measure(part, pts)
+    idx = pts.select("surface")
+    n_tracker = part.surface.normals(m0.u, m0.v) @ m0.T_part_tracker[:3, :3]
+    band = m0.u < 0.16
+    bump = np.where(band, 0.12 * np.sign(np.sin(2 * np.pi * m0.u / 0.03)), 0.0)
+    xyz = pts.xyz.copy()
+    xyz[idx] += bump[:, None] * n_tracker
+    bumped = dataclasses.replace(pts, xyz=xyz)
+    m = measure(part, bumped)
+    labels = np.array(m.labels)
+    in_band = {lab for lab, b in zip(m.labels, band, strict=True) if b}
+    assert len(in_band & set(m.rejected)) >= 15  # the measurement took them for outliers
+    d = diagnose(part, cell, bumped, model, measurement=m, dexels=(60, 10), check_top=False)
+    assert {r["label"] for r in d.rejected} == set(m.rejected)
+    for r in d.rejected:
+        i = int(np.flatnonzero(labels == r["label"])[0])
+        assert r["error_mm"] == pytest.approx(m.error[i]) and r["u"] == pytest.approx(m.u[i])
+    assert len(d.rejection_regions) == 1
+    reg = d.rejection_regions[0]
+    assert reg["u"][0] <= m.u[band].min() and m.u[band].max() <= reg["u"][1] < 0.35
+    assert "start of the cut" in reg["text"] and "not outliers" in reg["text"]
+    assert "rejections cluster" in d.verdict
+    write_diagnosis(d, tmp_path)
+    doc = json.loads((tmp_path / "diagnosis.json").read_text())
+    assert len(doc["rejected"]) == len(m.rejected) and len(doc["rejection_regions"]) == 1
+    assert "gross outliers" in (tmp_path / "diagnosis.txt").read_text()
+    # The same cut as simulated: the world's random outliers (if any) cluster nowhere.
+    plain = diagnose(part, cell, pts, model, measurement=m0, dexels=(60, 10), check_top=False)
+    assert plain.rejection_regions == () and "cluster" not in plain.verdict

@@ -290,6 +290,26 @@ def test_a_plugin_raising_inside_the_diagnosis_is_one_line(default_cut, tmp_path
     )
 
 
+@pytest.mark.slow
+def test_a_plugins_explain_that_raises_is_one_line(default_cut, tmp_path):
+    """The report's reading of a candidate calls the plugin's explain hook; when it raises,
+    the CLI prints one line naming the plugin file and ``Class.explain``."""
+    from metrology.points import write_points
+
+    text = _effect("Wordy", "return __import__('numpy').ones((ctx.n, 1))")
+    text += "\n    @staticmethod\n    def explain(values):\n        raise KeyError('amp')\n"
+    (tmp_path / "fx.py").write_text(text)
+    model = _model(tmp_path, '[plugins]\npaths = ["fx.py"]')
+    points = write_points(tmp_path / "points.csv", default_cut("xiong2020-blade").points)
+    args = ["diagnose", str(points), "--part", str(PART), "--cell", str(CELL)]
+    args += ["--model", str(model), "--candidates", "Wordy", "--dexels", "40x8"]
+    res = CliRunner().invoke(main, [*args, "-o", str(tmp_path / "out")])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert res.output.splitlines()[-1].startswith(
+        f"robomill: error: plugin {tmp_path / 'fx.py'}: Wordy.explain raised KeyError"
+    )
+
+
 # --- plugins in world files ----------------------------------------------------------------
 
 

@@ -72,6 +72,7 @@ from compensation.diagnose.noise import (
     wander_noise,
     white_sigma,
 )
+from compensation.diagnose.outliers import clustered_rejections, rejected_points
 from compensation.diagnose.refit import Refit, add_and_refit
 from compensation.diagnose.report import (
     diagnosis_text,
@@ -84,8 +85,10 @@ from compensation.diagnose.words import (
     Orientation,
     explain,
     failing_regions,
+    first_sentence,
     fmt,
     orientation,
+    rejection_words,
     suggestion,
 )
 from compensation.model import Model, load_model
@@ -115,6 +118,7 @@ __all__ = [
     "candidate_names",
     "check_best",
     "checked",
+    "clustered_rejections",
     "compare",
     "confusable_pairs",
     "contact_map",
@@ -125,6 +129,7 @@ __all__ = [
     "evidence_pairs",
     "explain",
     "failing_regions",
+    "first_sentence",
     "fit_candidate",
     "fit_model",
     "fmt",
@@ -145,6 +150,8 @@ __all__ = [
     "rank_candidates",
     "ranking_png",
     "refit_png",
+    "rejected_points",
+    "rejection_words",
     "reproduce",
     "suggestion",
     "time_factor",

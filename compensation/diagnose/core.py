@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -28,7 +28,8 @@ from compensation.diagnose.noise import (
     noise_covariance,
     point_noise,
 )
-from compensation.diagnose.words import failing_regions, orientation
+from compensation.diagnose.outliers import rejected_points
+from compensation.diagnose.words import failing_regions, orientation, rejection_words
 from compensation.effects.solver import BoundedGLS
 from compensation.model import Model, build_effects
 from metrology.align import spread_subset
@@ -78,7 +79,10 @@ class Diagnosis:
     "suggestion"}; floor : the non-repeatable floor (mm) and its parts in ``noise``;
     systematic : whether a systematic residual is left; proposed : the candidate that
     explains it (or None); verdict : the conclusion in words; fitted : the model's "fit"
-    parameters {"Type.param": (value, lo95, hi95)}.
+    parameters {"Type.param": (value, lo95, hi95)}; rejected : the points the measurement
+    rejected as gross outliers (left out of everything above) and rejection_regions : where
+    they cluster in space, a failure of the model rather than outliers
+    (:mod:`compensation.diagnose.outliers`).
     """
 
     model: Model
@@ -108,6 +112,8 @@ class Diagnosis:
     timings: dict = field(default_factory=dict)
     internals: dict = field(default_factory=dict, repr=False)  # contact map, noise model
     valid_points: int = 0  # the measurement's valid points (0: as many as the arrays hold)
+    rejected: tuple[dict, ...] = ()  # gross outliers (outliers.rejected_points), not fitted
+    rejection_regions: tuple[dict, ...] = ()  # where the rejections cluster (with "text")
 
     @property
     def subset(self) -> bool:
@@ -160,6 +166,11 @@ class Diagnosis:
                 for c in self.candidates
             ],
             "confusable": [{**c, "pair": list(c["pair"])} for c in self.confusable],
+            "rejected": list(self.rejected),
+            "rejection_regions": [
+                {**r, "u": list(r["u"]), "v": list(r["v"]), "errors_mm": list(r["errors_mm"])}
+                for r in self.rejection_regions
+            ],
             "timings_s": self.timings,
         }
 
@@ -412,6 +423,8 @@ def diagnose(
     laps.lap("compare")
 
     orient = orientation(part, program.tcp_path(), obs.uv, fit.cmap.samples[fit.cmap.index])
+    rejected = rejected_points(obs.m)
+    rejection_regions = rejection_words(part, obs.m, orient)
     regions, grid = (), None
     if cmp.systematic:
         say("where it fails")
@@ -453,8 +466,13 @@ def diagnose(
     conclusion = verdict(
         cmp.systematic, ranked, cmp.rss, noise, n, confusable, cmp.moran_z, cmp.offset_z
     )
+    if rejection_regions:  # the fit never saw them: the verdict must not read as the whole story
+        words, *rest = conclusion
+        where = "; ".join(r["text"] for r in rejection_regions)
+        conclusion = (f"{words}; but the measurement's rejections cluster: {where}", *rest)
     found = (regions, grid, tuple(ranked), tuple(confusable), conclusion)
-    return _assemble(model, obs, fit, cmp, noise, found, laps.times)
+    d = _assemble(model, obs, fit, cmp, noise, found, laps.times)
+    return replace(d, rejected=rejected, rejection_regions=rejection_regions)
 
 
 def _assemble(model, obs, fit, cmp, noise, found, timings) -> Diagnosis:

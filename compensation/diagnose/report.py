@@ -36,9 +36,16 @@ def diagnosis_text(d: Diagnosis, refit: Refit | None = None) -> str:
     for k, (v, lo, hi) in d.fitted.items():
         lines.append(f"  fitted          {k} = {fmt(v)} [{fmt(lo)}, {fmt(hi)}]")
     lines.append(f"  verdict         {d.verdict}")
-    if d.regions:
+    if d.regions or d.rejection_regions:
         lines.append("where it fails:")
-        lines += [f"  - {r['text']}" for r in d.regions]
+        lines += [f"  - {r['text']}" for r in (*d.regions, *d.rejection_regions)]
+    if d.rejected:
+        shown = ", ".join(f"{r['label']} {r['error_mm']:+.3f} mm" for r in d.rejected[:5])
+        more = f" and {len(d.rejected) - 5} more" if len(d.rejected) > 5 else ""
+        lines.append(
+            f"  gross outliers  {len(d.rejected)} point(s) left out of the fit, largest "
+            f"first: {shown}{more} (all in diagnosis.json)"
+        )
     if d.candidates:
         lines.append("candidates (best first):")
         lines.append("  effect              dBIC   RMS um  Z after  share")

@@ -9,6 +9,7 @@ Regions are records {"u": (lo, hi), "v": (lo, hi), "mean_mm", "area" (share of t
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,8 +21,10 @@ __all__ = [
     "Orientation",
     "explain",
     "failing_regions",
+    "first_sentence",
     "fmt",
     "orientation",
+    "rejection_words",
     "suggestion",
 ]
 
@@ -76,13 +79,41 @@ def _u_words(lo: float, hi: float, o: Orientation, span: tuple[float, float]) ->
     return f"between u = {lo:.2f} and u = {hi:.2f}"
 
 
+def rejection_words(part, m, orient: Orientation) -> tuple[dict, ...]:
+    """The regions where measurement ``m``'s gross-outlier rejections cluster
+    (:func:`compensation.diagnose.outliers.clustered_rejections` over its surface points
+    with an error), each with a "text" in the part's words."""
+    from compensation.diagnose.outliers import clustered_rejections
+
+    ok = np.isfinite(m.error)
+    u, v = m.u[ok], m.v[ok]
+    regions = clustered_rejections(u, v, ~m.valid[ok], m.error[ok])
+    span = (float(u.min()), float(u.max())) if u.size else (0.0, 1.0)
+    out = []
+    for r in regions:
+        where = (
+            f"{_v_words(*r['v'], orient, part.surface.domain[1])} {_u_words(*r['u'], orient, span)}"
+        )
+        lo, hi = r["errors_mm"]
+        text = (
+            f"{r['rejected']} of the {r['points']} points {where} were rejected as gross "
+            f"outliers ({r['rate_ratio']:.0f} times the rate elsewhere, p = {r['p_value']:.1e}; "
+            f"errors {lo:+.3f} to {hi:+.3f} mm): an error the model lacks there, not outliers"
+        )
+        out.append({**r, "text": text})
+    return tuple(out)
+
+
 def fmt(x: float) -> str:
     """A figure to 3 significant digits."""
     return f"{x:.3g}"
 
 
 def explain(name: str, cls, values: dict) -> str:
-    """A physically worded reading of a fitted candidate."""
+    """A physically worded reading of a fitted candidate: the effect's own
+    ``explain(values)`` when it has one (``values``: parameter name -> fitted value, in the
+    parameter's unit), else the library's wording, else the first sentence of the class
+    docstring with the values."""
     if hasattr(cls, "explain"):
         return str(cls.explain(values))
     v = values
@@ -138,8 +169,19 @@ def explain(name: str, cls, values: dict) -> str:
             "the residual scales with the cutting force: consistent with edge-force "
             "coefficients " + ", ".join(f"{k} = {x:.4g}" for k, x in v.items())
         )
-    doc = (cls.__doc__ or name).strip().splitlines()[0]
+    doc = first_sentence(cls.__doc__) or name
     return f"consistent with {name} ({doc}): " + ", ".join(f"{k} = {fmt(x)}" for k, x in v.items())
+
+
+def first_sentence(doc: str | None) -> str:
+    """The first sentence of a docstring, its lines joined ("" for none): up to the first
+    full stop that ends a word and is followed by a space or the end, or the first blank
+    line, whichever comes first; without a full stop of its own, that paragraph."""
+    paragraph = " ".join((doc or "").strip().split("\n\n", 1)[0].split())
+    for m in re.finditer(r"(?<=[A-Za-z0-9)\]])\.(?=\s|$)", paragraph):
+        if not re.search(r"\b(e\.g|i\.e|cf|vs|approx|eq|Fig|No)$", paragraph[: m.start()]):
+            return paragraph[: m.start()]
+    return paragraph
 
 
 _SEPARATE = {
