@@ -82,36 +82,32 @@ def default_cut(tmp_path_factory):
 
 
 # Seconds each of the longest test files takes, from the test durations of a two-worker run
-# on an idle machine (2026-12-21, after the interrupt and batch tests were cut to 4 and 2
-# inputs); only their order matters. xdist hands out whole files in this order, longest
-# first, so the longest does not start last (make passes --no-loadscope-reorder: xdist's
-# own order is by test count). Files not listed follow in collection order.
+# on an idle machine (2026-12-24, the step results memoised within a worker); only their
+# order matters. xdist hands out whole files in this order, longest first, so the longest
+# does not start last (make passes --no-loadscope-reorder: xdist's own order is by test
+# count). Files not listed follow in collection order.
 FILE_SECONDS = {
-    "test_acceptance_loop.py": 110,
-    "test_acceptance_diagnose.py": 92,
-    "test_mirror.py": 92,
-    "test_ilc_run.py": 90,
-    "test_corpus.py": 80,
-    "test_browser.py": 78,
-    "test_cli.py": 68,
-    "test_interrupts.py": 60,
-    "test_acceptance_diagnose_default.py": 50,
-    "test_batch.py": 45,
-    "test_web.py": 42,
-    "test_dynamics.py": 40,
-    "test_alignment.py": 38,
-    "test_diagnose.py": 38,
-    "test_fit_check.py": 30,
-    "test_tracking.py": 25,
-    "test_outdir.py": 22,
-    "test_world.py": 20,
-    "test_distance.py": 19,
-    "test_program.py": 17,
-    "test_ik.py": 15,
-    "test_toolpath.py": 13,
-    "test_measure_report.py": 13,
-    "test_readme.py": 9,
-    "test_effects.py": 8,
+    "test_acceptance_loop.py": 43,
+    "test_browser.py": 32,
+    "test_ilc_run.py": 32,
+    "test_acceptance_diagnose.py": 29,
+    "test_corpus.py": 27,
+    "test_interrupts.py": 27,
+    "test_mirror.py": 26,
+    "test_cli.py": 19,
+    "test_acceptance_diagnose_default.py": 15,
+    "test_diagnose.py": 13,
+    "test_batch.py": 13,
+    "test_web.py": 12,
+    "test_alignment.py": 10,
+    "test_dynamics.py": 9,
+    "test_measure_report.py": 7,
+    "test_distance.py": 7,
+    "test_outdir.py": 6,
+    "test_tracking.py": 5,
+    "test_program.py": 4,
+    "test_surface.py": 4,
+    "test_toolpath.py": 4,
 }
 
 
