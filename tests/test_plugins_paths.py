@@ -271,42 +271,39 @@ def test_the_cli_prints_a_note_on_stderr(tmp_path):
     assert said[1].startswith("robomill: error: ") and "stop here" in said[1]
 
 
-@pytest.mark.slow
-def test_a_plugin_raising_inside_the_diagnosis_is_one_line(default_cut, tmp_path):
-    """End to end: the diagnosis evaluates the plugin's candidate, which raises; the CLI
-    prints one line naming the plugin file and the method, exit status 2."""
-    from metrology.points import write_points
-
-    (tmp_path / "fx.py").write_text(_effect("Broken", "return 1 / 0", "divides by zero"))
-    model = _model(tmp_path, '[plugins]\npaths = ["fx.py"]')
-    points = write_points(tmp_path / "points.csv", default_cut("xiong2020-blade").points)
-    args = ["diagnose", str(points), "--part", str(PART), "--cell", str(CELL)]
-    args += ["--model", str(model), "--candidates", "Broken", "--dexels", "40x8"]
-    res = CliRunner().invoke(main, [*args, "-o", str(tmp_path / "out")])
-    assert res.exit_code == 2 and "Traceback" not in res.output
-    assert res.output.splitlines()[-1].startswith(
-        f"robomill: error: plugin {tmp_path / 'fx.py'}: Broken.design_matrix raised "
-        "ZeroDivisionError: division by zero (line "
-    )
+_WORDY = _effect("Wordy", "return __import__('numpy').ones((ctx.n, 1))") + (
+    "\n    @staticmethod\n    def explain(values):\n        raise KeyError('amp')\n"
+)
 
 
 @pytest.mark.slow
-def test_a_plugins_explain_that_raises_is_one_line(default_cut, tmp_path):
-    """The report's reading of a candidate calls the plugin's explain hook; when it raises,
-    the CLI prints one line naming the plugin file and ``Class.explain``."""
+@pytest.mark.parametrize(
+    ("name", "text", "said"),
+    [
+        (
+            "Broken",
+            _effect("Broken", "return 1 / 0", "divides by zero"),
+            "Broken.design_matrix raised ZeroDivisionError: division by zero (line ",
+        ),
+        ("Wordy", _WORDY, "Wordy.explain raised KeyError"),
+    ],
+    ids=["design_matrix", "explain"],
+)
+def test_a_plugin_raising_inside_the_diagnosis_is_one_line(default_cut, tmp_path, name, text, said):
+    """End to end: the diagnosis evaluates the plugin's candidate (its design matrix, then
+    the report's reading of it through its explain hook), which raises; the CLI prints one
+    line naming the plugin file and the method, exit status 2."""
     from metrology.points import write_points
 
-    text = _effect("Wordy", "return __import__('numpy').ones((ctx.n, 1))")
-    text += "\n    @staticmethod\n    def explain(values):\n        raise KeyError('amp')\n"
     (tmp_path / "fx.py").write_text(text)
     model = _model(tmp_path, '[plugins]\npaths = ["fx.py"]')
     points = write_points(tmp_path / "points.csv", default_cut("xiong2020-blade").points)
     args = ["diagnose", str(points), "--part", str(PART), "--cell", str(CELL)]
-    args += ["--model", str(model), "--candidates", "Wordy", "--dexels", "40x8"]
+    args += ["--model", str(model), "--candidates", name, "--dexels", "40x8"]
     res = CliRunner().invoke(main, [*args, "-o", str(tmp_path / "out")])
     assert res.exit_code == 2 and "Traceback" not in res.output
     assert res.output.splitlines()[-1].startswith(
-        f"robomill: error: plugin {tmp_path / 'fx.py'}: Wordy.explain raised KeyError"
+        f"robomill: error: plugin {tmp_path / 'fx.py'}: {said}"
     )
 
 
