@@ -135,6 +135,7 @@ def measure(
     # weights and the refinement from one patch were most of the time of every pass.
     check_memory(int(valid.sum()))
     built, weights, start = valid.copy(), None, (0, 0)
+    near = _Neighbours(fp.foot)
     if valid.sum() >= 32:  # else decompose says there are too few
         weights = inverse_distance_weights(fp.foot[valid])
     while True:
@@ -153,7 +154,7 @@ def measure(
         while True:
             sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
             bad = np.abs(r) > reject * max(sigma, 1e-12)
-            bad |= _unchecked_outliers(fp.foot[valid], error[valid], h, reject * sigma)
+            bad |= _unchecked_outliers(near, valid, error, h, reject * sigma)
             if not bad.any():
                 break
             valid[np.flatnonzero(valid)[bad]] = False
@@ -166,10 +167,8 @@ def measure(
         if weights is None:  # a kept point lost every neighbour
             weights = inverse_distance_weights(fp.foot[valid])
         built = valid.copy()
-    labels = tuple(points.labels[i] for i in idx)
-    rejected = tuple(
-        lab for lab, ok, e in zip(labels, valid, error, strict=True) if not ok and np.isfinite(e)
-    )
+    labels = tuple(points.labels[i] for i in idx.tolist())
+    rejected = tuple(labels[i] for i in np.flatnonzero(~valid & np.isfinite(error)).tolist())
     return Measurement(
         points, res, frame, T, labels, centres, fp.u, fp.v, error, valid, rejected, dec, fp.foot
     )
@@ -180,23 +179,55 @@ UNCHECKED_LEVERAGE = 0.9
 _NEIGHBOURS = 8
 
 
-def _unchecked_outliers(xyz, e, leverage, limit: float) -> np.ndarray:
-    """(n,) bool: points the field cannot check (hat diagonal above ``UNCHECKED_LEVERAGE``)
-    whose error differs from the median of their 8 nearest neighbours' (``xyz`` mm, the
-    foot points) by more than ``limit`` mm times 1.1 (the spread of a difference to a
-    median of 8). A gross outlier whose foot point falls outside the plan's rows (a knock
-    that moved the ball sideways) sits alone in an end span of the field's knots: the field
-    passes through it and its own residual is ~0 (at 2e4 points, 15 of about 100 knocks of
-    up to 3 mm stayed in)."""
-    out = np.zeros(e.size, bool)
-    lone = np.flatnonzero(leverage > UNCHECKED_LEVERAGE)
-    if lone.size == 0 or e.size <= _NEIGHBOURS:
-        return out
-    from scipy.spatial import cKDTree
+class _Neighbours:
+    """The nearest kept neighbours of points among all of ``xyz`` (n, 3) mm: one k-d tree
+    over every point, built when first asked and queried for more neighbours than needed,
+    the removed ones skipped (a rebuild over the kept points for a point that lost too
+    many); a tree per rejection pass cost a second at 1e6 points."""
 
-    _, j = cKDTree(xyz).query(xyz[lone], _NEIGHBOURS + 1)
-    med = np.median(e[j[:, 1:]], axis=1)
-    out[lone] = np.abs(e[lone] - med) > 1.1 * limit
+    _SPARE = 16
+
+    def __init__(self, xyz: np.ndarray) -> None:
+        self.xyz = xyz
+        self._tree = None
+
+    def kept(self, at: np.ndarray, kept: np.ndarray, k: int) -> np.ndarray:
+        """(len(at), k) indices into xyz of the k nearest points where ``kept`` holds,
+        each point ``at`` (indices, kept themselves) left out of its own row."""
+        from scipy.spatial import cKDTree
+
+        if self._tree is None:
+            self._tree = cKDTree(self.xyz)
+        q = min(k + 1 + self._SPARE, len(self.xyz))
+        _, j = self._tree.query(self.xyz[at], q)
+        ok = kept[j] & (j != at[:, None])
+        first = ok & (np.cumsum(ok, axis=1) <= k)
+        full = first.sum(axis=1) == k
+        out = np.empty((at.size, k), dtype=np.int64)
+        out[full] = j[full][first[full]].reshape(-1, k)
+        if not full.all():  # too many removed close by: ask the kept points alone
+            idx = np.flatnonzero(kept)
+            _, jj = cKDTree(self.xyz[idx]).query(self.xyz[at[~full]], k + 1)
+            out[~full] = idx[jj[:, 1:]]
+        return out
+
+
+def _unchecked_outliers(near: _Neighbours, kept, error, leverage, limit: float) -> np.ndarray:
+    """(m,) bool over the kept points (``kept`` (n,) bool, m of them, in order; ``error``
+    (n,) mm; ``leverage`` (m,)): those the field cannot check (hat diagonal above
+    ``UNCHECKED_LEVERAGE``) whose error differs from the median of their 8 nearest kept
+    neighbours' (over the foot points ``near`` holds) by more than ``limit`` mm times 1.1
+    (the spread of a difference to a median of 8). A gross outlier whose foot point falls
+    outside the plan's rows (a knock that moved the ball sideways) sits alone in an end
+    span of the field's knots: the field passes through it and its own residual is ~0 (at
+    2e4 points, 15 of about 100 knocks of up to 3 mm stayed in)."""
+    out = np.zeros(leverage.size, bool)
+    lone = np.flatnonzero(leverage > UNCHECKED_LEVERAGE)
+    if lone.size == 0 or leverage.size <= _NEIGHBOURS:
+        return out
+    at = np.flatnonzero(kept)[lone]
+    med = np.median(error[near.kept(at, kept, _NEIGHBOURS)], axis=1)
+    out[lone] = np.abs(error[at] - med) > 1.1 * limit
     return out
 
 

@@ -251,3 +251,21 @@ def test_a_failed_fine_alignment_fails_the_fine_frame_and_warns_in_the_datum_fra
     assert len(lines) == 1 and str(src) in lines[0] and "too few points left" in lines[0]
     assert ("not at a fit" in lines[0]) == (frame == "fine")
     assert ("warning" in lines[0]) == (frame == "datums")
+
+
+@pytest.mark.parametrize("removed", [0.01, 0.6])
+def test_nearest_kept_neighbours_match_brute_force(removed):
+    """One tree over all foot points, removed points skipped (and a rebuild where too many
+    are gone close by: 60 % removed), against the brute-force 8 nearest kept points."""
+    from metrology.report import _Neighbours
+
+    rng = np.random.default_rng(7)
+    xyz = rng.random((3000, 3)) * [100.0, 20.0, 1.0]
+    kept = rng.random(3000) > removed
+    at = rng.choice(np.flatnonzero(kept), 200, replace=False)
+    got = _Neighbours(xyz).kept(at, kept, 8)
+    d = np.linalg.norm(xyz[at][:, None, :] - xyz[None, :, :], axis=2)
+    d[:, ~kept] = np.inf
+    d[np.arange(at.size), at] = np.inf
+    ref = np.argsort(d, axis=1)[:, :8]
+    assert np.array_equal(np.sort(got, axis=1), np.sort(ref, axis=1))
