@@ -381,9 +381,38 @@ def test_an_added_thermal_drift_is_refit_from_its_first_order_fit(drift, seed):
     before, after = res.steps
     assert before.systematic and not after.systematic
     assert after.rms < 0.6 * before.rms and after.rms <= after.floor
-    # The cut lasts 7.3 s. (The interval does not yet cover the true tau: 20 s gives
-    # 1 .. 7.7 s, 4 s gives 1 .. 3.9 s; one cut hardly sees the time constant.)
-    assert after.fitted["ThermalDrift.tau"][0] < 60.0
+    # The cut lasts 7.3 s: tau's profile interval holds the truth (its Wald interval did
+    # not: 1 .. 7.7 s for 20 s, 1 .. 3.9 s for 4 s).
+    tau, lo, hi = after.fitted["ThermalDrift.tau"]
+    assert lo <= drift["tau"] <= hi and tau < 60.0
+
+
+@pytest.mark.slow
+def test_the_time_constants_profile_interval_covers_the_truth_over_seeds():
+    """A drift of 0.08 mm with tau of 3, 8 and 20 s on the 7.3 s cut, 6 seeds each, added
+    with --add ThermalDrift: tau's 95 % profile interval holds the true value in at least
+    16 of the 18 cases (18 measured), and it reaches far above the cut's length, as it
+    must: one cut hardly sees the time constant."""
+    part, cell, program, model, _ = setup()
+    covered, tops = 0, []
+    for tau in (3.0, 8.0, 20.0):
+        for seed in range(20, 26):
+            sim, _ = run("xiong2020-blade", model, [ThermalDrift(dx=0.08, tau=tau)], seed=seed)
+            res = add_and_refit(
+                part,
+                cell,
+                sim.points,
+                model,
+                ["ThermalDrift"],
+                program=program,
+                dexels=DEXELS,
+                cache=CACHE,
+            )
+            _, lo, hi = res.steps[-1].fitted["ThermalDrift.tau"]
+            covered += lo <= tau <= hi
+            tops.append(hi)
+    assert covered >= 16
+    assert min(tops) > 7.3 * 5
 
 
 @pytest.mark.slow

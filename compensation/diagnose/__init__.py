@@ -45,7 +45,9 @@ from compensation.diagnose.core import (
     compare,
     diagnose,
     fit_model,
+    is_scale,
     observe,
+    profile_interval,
 )
 from compensation.diagnose.evidence import (
     CONFUSABLE,
@@ -136,6 +138,7 @@ __all__ = [
     "generating_samples",
     "hint_key",
     "interval",
+    "is_scale",
     "leaves_no_pattern",
     "load_model",
     "low_rank",
@@ -147,6 +150,7 @@ __all__ = [
     "path_factor",
     "point_noise",
     "predict",
+    "profile_interval",
     "rank_candidates",
     "ranking_png",
     "refit_png",
