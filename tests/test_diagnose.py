@@ -394,10 +394,10 @@ def test_the_time_constants_profile_interval_covers_the_truth_over_seeds():
     16 of the 18 cases (18 measured), and it reaches far above the cut's length, as it
     must: one cut hardly sees the time constant."""
     part, cell, program, model, _ = setup()
-    covered, tops = 0, []
+    covered, tops, ranked = 0, [], []
     for tau in (3.0, 8.0, 20.0):
         for seed in range(20, 26):
-            sim, _ = run("xiong2020-blade", model, [ThermalDrift(dx=0.08, tau=tau)], seed=seed)
+            sim, d = run("xiong2020-blade", model, [ThermalDrift(dx=0.08, tau=tau)], seed=seed)
             res = add_and_refit(
                 part,
                 cell,
@@ -411,8 +411,13 @@ def test_the_time_constants_profile_interval_covers_the_truth_over_seeds():
             _, lo, hi = res.steps[-1].fitted["ThermalDrift.tau"]
             covered += lo <= tau <= hi
             tops.append(hi)
+            # The ranking's candidate, where it was ranked (13 of the 18 cases).
+            c = next((c for c in d.candidates if c.name == "ThermalDrift"), None)
+            if c is not None:
+                ranked.append(c.params["tau"][1] <= tau <= c.params["tau"][2])
     assert covered >= 16
     assert min(tops) > 7.3 * 5
+    assert len(ranked) >= 10 and sum(ranked) >= 0.9 * len(ranked)
 
 
 @pytest.mark.slow

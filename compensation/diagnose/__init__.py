@@ -45,7 +45,6 @@ from compensation.diagnose.core import (
     compare,
     diagnose,
     fit_model,
-    is_scale,
     observe,
     profile_interval,
 )
@@ -75,6 +74,7 @@ from compensation.diagnose.noise import (
     white_sigma,
 )
 from compensation.diagnose.outliers import clustered_rejections, rejected_points
+from compensation.diagnose.profile import PROFILE_POINTS, is_scale, scale_profile
 from compensation.diagnose.refit import Refit, add_and_refit
 from compensation.diagnose.report import (
     diagnosis_text,
@@ -103,6 +103,7 @@ __all__ = [
     "EVIDENCE_BIC",
     "GN_MAX_NFEV",
     "HINT_WINDOW",
+    "PROFILE_POINTS",
     "Z_CRIT",
     "Candidate",
     "Comparison",
@@ -157,6 +158,7 @@ __all__ = [
     "rejected_points",
     "rejection_words",
     "reproduce",
+    "scale_profile",
     "suggestion",
     "time_factor",
     "verdict",

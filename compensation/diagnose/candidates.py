@@ -18,6 +18,7 @@ import numpy as np
 
 from compensation.diagnose.evidence import bic, interval
 from compensation.diagnose.noise import moran_z
+from compensation.diagnose.profile import is_scale, scale_profile
 from compensation.diagnose.words import explain
 from compensation.effects.solver import BoundedGLS
 from compensation.model import NON_REPEATABLE
@@ -167,6 +168,24 @@ def rank_candidates(names, model, cmap, resid, free, noise, tests, say):
             p.name: interval(theta[i], math.sqrt(max(fit.cov_[i, i], 0)), dof, *p.bounds, pc)
             for i, p in enumerate(cls.params)
         }
+        for i, p in enumerate(cls.params):
+            if is_scale(p) and not cls.linear:
+                others = [j for j in range(pc) if j != i]
+                lo_c, hi_c = eff.bounds
+                params[p.name] = scale_profile(
+                    cmap,
+                    eff,
+                    i,
+                    theta,
+                    eff.theta,
+                    others,
+                    resid,
+                    (lo_c[others] - theta[others], hi_c[others] - theta[others]),
+                    (Xf, lo_f, hi_f),
+                    noise,
+                    (fit.rss_ / max(dof, 1), dof, pc),
+                    float(theta[i]),
+                )
         rss = float(fit.residual_ @ fit.residual_)
         sigs[name] = fit.jac_[:, :pc]
         fitted_sigs[name] = fit.jac_[:, :pc] @ (theta - eff.theta)

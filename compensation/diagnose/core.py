@@ -11,7 +11,6 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.stats import t as student_t
 
 from compensation.diagnose.candidates import (
     Candidate,
@@ -30,6 +29,7 @@ from compensation.diagnose.noise import (
     point_noise,
 )
 from compensation.diagnose.outliers import rejected_points
+from compensation.diagnose.profile import is_scale, scale_profile
 from compensation.diagnose.words import failing_regions, orientation, rejection_words
 from compensation.effects.solver import BoundedGLS
 from compensation.model import Model, build_effects
@@ -351,66 +351,30 @@ def fit_model(
     return ModelFit(effects, pred, free, cmap, Xf, lo_f, hi_f, base, refine)
 
 
-def is_scale(p) -> bool:
-    """Whether parameter ``p`` is a scale (a time constant and the like): positive bounds
-    spanning more than a factor of 20, where the errors depend on it far from linearly."""
-    lo, hi = p.bounds
-    return lo > 0 and hi > 20 * lo
-
-
-PROFILE_POINTS = 41  # values of a scale parameter tried across its bounds
-
-
 def profile_interval(fit: ModelFit, j: int, noise: NoiseModel, m: int = 1):
-    """(value, lo95, hi95) of the model's free parameter j by its profile likelihood: the
-    parameter held at ``PROFILE_POINTS`` values spaced logarithmically over its bounds (and
-    at the estimate), the other free parameters refitted each time (bounded GLS through
-    the contact map, the same effect's columns taken at the held value), and the interval
-    the values whose whitened residual sum of squares exceeds the least by at most
-    s^2 t^2 (s^2 the fit's residual variance, t the quantile of :func:`interval`, m the
-    effect's free parameters); the crossings interpolated between values, a bound where
-    the data do not bound it. A Wald interval of a time constant on one short cut ends at
-    a few seconds whatever the truth: the cut hardly sees it (docs/methods/diagnosis.md,
-    "Intervals of time constants")."""
+    """(value, lo95, hi95) of the model's free parameter j, a scale parameter, by its
+    profile likelihood (:func:`compensation.diagnose.profile.scale_profile`): held over
+    its bounds, the other free parameters refitted through the contact map."""
     i, k, _ = fit.free[j]
-    eff, cmap, base = fit.effects[i], fit.cmap, fit.base
+    eff, base = fit.effects[i], fit.base
     theta0 = np.asarray(eff.theta, float)
-    lo_p, hi_p = eff.params[k].bounds
-    value = float(theta0[k] + base.coef_[j])
-    r_full = base.residual_ + fit.Xf @ base.coef_  # the residual the increments were fitted to
     same = [jj for jj, f in enumerate(fit.free) if f[0] == i and jj != j]
     rest = [jj for jj, f in enumerate(fit.free) if f[0] != i]
-    grid = np.unique(np.r_[np.geomspace(lo_p, hi_p, PROFILE_POINTS), np.clip(value, lo_p, hi_p)])
-    rss = np.empty(grid.size)
-    for g, t in enumerate(grid):
-        theta = theta0.copy()
-        theta[k] = t
-        s = cmap.signature(eff, theta, theta0)
-        cols = cmap.columns(eff, theta)[:, [fit.free[jj][1] for jj in same]]
-        X = np.hstack([cols, fit.Xf[:, rest]])
-        sel = same + rest
-        gls = BoundedGLS(fit.lo_f[sel], fit.hi_f[sel], noise)
-        rss[g] = (
-            gls.fit(X, r_full - s).rss_ if sel else float(np.sum(noise.whiten(r_full - s) ** 2))
-        )
-    n, q = r_full.size, fit.Xf.shape[1]
-    s2 = base.rss_ / max(n - q, 1)
-    tq = float(student_t.ppf(1 - 0.025 / max(m, 1), max(n - q, 1)))
-    excess = (rss - rss.min()) / s2 - tq**2  # <= 0 inside
-    inside = np.flatnonzero(excess <= 0)
-    a, b = inside[0], inside[-1]
-    lg = np.log(grid)
-    lo = (
-        grid[0]
-        if a == 0
-        else float(np.exp(np.interp(0.0, [excess[a], excess[a - 1]], [lg[a], lg[a - 1]])))
+    n, q = base.residual_.size, fit.Xf.shape[1]
+    return scale_profile(
+        fit.cmap,
+        eff,
+        k,
+        theta0,
+        theta0,
+        [fit.free[jj][1] for jj in same],
+        base.residual_ + fit.Xf @ base.coef_,  # the residual the increments were fitted to
+        (fit.lo_f[same], fit.hi_f[same]),
+        (fit.Xf[:, rest], fit.lo_f[rest], fit.hi_f[rest]),
+        noise,
+        (base.rss_ / max(n - q, 1), n - q, m),
+        float(theta0[k] + base.coef_[j]),
     )
-    hi = (
-        grid[-1]
-        if b == grid.size - 1
-        else float(np.exp(np.interp(0.0, [excess[b], excess[b + 1]], [lg[b], lg[b + 1]])))
-    )
-    return (value, float(min(lo, value)), float(max(hi, value)))
 
 
 def compare(obs: Observation, fit: ModelFit, noise: NoiseModel) -> Comparison:
