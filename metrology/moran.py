@@ -184,8 +184,8 @@ class SpatialWeights:
         sums = L.sum(axis=1)
         if not np.all(sums > 0):
             return None
-        # Each row scaled in place (a product with a diagonal matrix took a second per 1e6
-        # rows); the column selection keeps the indices sorted.
+        # Each row scaled in place: a product with a diagonal matrix took a second per 1e6
+        # rows.
         L = _int32(L)
         L.data *= np.repeat(1.0 / sums, np.diff(L.indptr))
         L.sort_indices()

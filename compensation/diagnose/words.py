@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from compensation.diagnose.outliers import clustered_rejections
 from metrology.decompose import decompose
 
 __all__ = [
@@ -83,8 +84,6 @@ def rejection_words(part, m, orient: Orientation) -> tuple[dict, ...]:
     """The regions where measurement ``m``'s gross-outlier rejections cluster
     (:func:`compensation.diagnose.outliers.clustered_rejections` over its surface points
     with an error), each with a "text" in the part's words."""
-    from compensation.diagnose.outliers import clustered_rejections
-
     ok = np.isfinite(m.error)
     u, v = m.u[ok], m.v[ok]
     regions = clustered_rejections(u, v, ~m.valid[ok], m.error[ok])
