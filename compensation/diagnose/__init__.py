@@ -58,6 +58,7 @@ from compensation.diagnose.evidence import (
     evidence_pairs,
     interval,
     leaves_no_pattern,
+    posterior,
     reproduce,
     verdict,
 )
@@ -150,6 +151,7 @@ __all__ = [
     "orientation",
     "path_factor",
     "point_noise",
+    "posterior",
     "predict",
     "profile_interval",
     "rank_candidates",

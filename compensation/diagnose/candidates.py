@@ -53,7 +53,8 @@ class Candidate:
     z after it; share : the share of the residual's sum of squares it explains; converged :
     the solver's status; checked : refitted by full simulation; contact_fit : {name:
     value} of the fit on the contact map (before any such check): where a refit with the
-    effect added starts.
+    effect added starts; probability : its posterior probability among the model alone
+    and the ranked candidates (:func:`compensation.diagnose.evidence.posterior`).
     """
 
     name: str
@@ -72,6 +73,7 @@ class Candidate:
     converged: bool
     checked: bool
     contact_fit: dict
+    probability: float = float("nan")
 
     def as_dict(self) -> dict:
         """The fields as a dict, in their order (the JSON record)."""

@@ -20,7 +20,14 @@ from compensation.diagnose.candidates import (
     rank_candidates,
 )
 from compensation.diagnose.contact import ContactMap, Prediction, contact_map, hint_key, predict
-from compensation.diagnose.evidence import Z_CRIT, bic, confusable_pairs, interval, verdict
+from compensation.diagnose.evidence import (
+    Z_CRIT,
+    bic,
+    confusable_pairs,
+    interval,
+    posterior,
+    verdict,
+)
 from compensation.diagnose.noise import (
     NoiseModel,
     datum_frame_covariance,
@@ -115,6 +122,7 @@ class Diagnosis:
     valid_points: int = 0  # the measurement's valid points (0: as many as the arrays hold)
     rejected: tuple[dict, ...] = ()  # gross outliers (outliers.rejected_points), not fitted
     rejection_regions: tuple[dict, ...] = ()  # where the rejections cluster (with "text")
+    probability_model: float = float("nan")  # P(nothing missing) beside the candidates'
 
     @property
     def subset(self) -> bool:
@@ -167,6 +175,7 @@ class Diagnosis:
                 for c in self.candidates
             ],
             "confusable": [{**c, "pair": list(c["pair"])} for c in self.confusable],
+            "probability_model": self.probability_model,
             "rejected": list(self.rejected),
             "rejection_regions": [
                 {**r, "u": list(r["u"]), "v": list(r["v"]), "errors_mm": list(r["errors_mm"])}
@@ -488,6 +497,8 @@ def diagnose(
             )
 
         ranked = check_best(ranked, rediagnose, model, noise, cmp.rss, say)
+    p_model, p_cand = posterior([c.delta_bic for c in ranked])
+    ranked = [replace(c, probability=float(p)) for c, p in zip(ranked, p_cand, strict=True)]
     laps.lap("candidates")
     n = cmp.residual.size
     confusable = confusable_pairs(ranked, sigs, fitted_sigs, fit.Xf, noise, n)
@@ -501,7 +512,12 @@ def diagnose(
         conclusion = (f"{words}; but the measurement's rejections cluster: {where}", *rest)
     found = (regions, grid, tuple(ranked), tuple(confusable), conclusion)
     d = _assemble(model, obs, fit, cmp, noise, found, laps.times)
-    return replace(d, rejected=rejected, rejection_regions=rejection_regions)
+    return replace(
+        d,
+        rejected=rejected,
+        rejection_regions=rejection_regions,
+        probability_model=p_model if ranked else float("nan"),
+    )
 
 
 def _assemble(model, obs, fit, cmp, noise, found, timings) -> Diagnosis:

@@ -28,6 +28,7 @@ __all__ = [
     "evidence_pairs",
     "interval",
     "leaves_no_pattern",
+    "posterior",
     "reproduce",
     "verdict",
 ]
@@ -50,6 +51,18 @@ def interval(value, sd, dof, lo, hi, m=1):
     of the time."""
     q = float(student_t.ppf(1 - 0.025 / max(m, 1), max(dof, 1)))
     return (float(value), float(max(value - q * sd, lo)), float(min(value + q * sd, hi)))
+
+
+def posterior(delta_bics) -> tuple[float, np.ndarray]:
+    """(the model alone's, each candidate's) posterior probability from the evidence: the
+    hypotheses "nothing is missing" and "candidate k is missing" with equal priors, each's
+    marginal likelihood by its BIC, exp(-BIC / 2) (Schwarz); ``delta_bics`` (K,) are the
+    candidates' BIC less the model's. Over these hypotheses only: an effect outside the
+    library takes no probability of its own (the verdict says "not explained" then)."""
+    d = np.r_[0.0, np.asarray(delta_bics, float)]
+    w = np.exp(-0.5 * (d - d.min()))
+    p = w / w.sum()
+    return float(p[0]), p[1:]
 
 
 def reproduce(A: np.ndarray, s: np.ndarray) -> float:

@@ -48,12 +48,16 @@ def diagnosis_text(d: Diagnosis, refit: Refit | None = None) -> str:
         )
     if d.candidates:
         lines.append("candidates (best first):")
-        lines.append("  effect              dBIC   RMS um  Z after  share")
+        lines.append("  effect              dBIC   RMS um  Z after  share  probability")
         for c in d.candidates:
             lines.append(
                 f"  {c.name:<18} {c.delta_bic:7.1f}  {c.rms_after * um:6.1f}  "
-                f"{c.z_after:7.2f}  {c.share:5.1%}"
+                f"{c.z_after:7.2f}  {c.share:5.1%}  {c.probability:11.3f}"
             )
+        lines.append(
+            f"  (nothing missing: {d.probability_model:.3f}; probabilities among the model "
+            "and these candidates, equal priors, from BIC)"
+        )
         for c in d.candidates[:3]:
             lines.append(f"  {c.name}: {c.explanation}")
             for p, (v, lo, hi) in c.params.items():
