@@ -652,6 +652,21 @@ def test_write_diagnosis_and_cli(tmp_path):
         ],
     )
     assert bad.exit_code == 2 and "unknown effect 'Nope'" in bad.output
+    # --select: the runout is added and the path written; it excludes --add.
+    head = ["diagnose", str(pts), "--part", str(ROOT / "samples/xiong2020-blade/part.toml")]
+    head += ["--cell", str(ROOT / "samples/cells/kr210-flank.toml")]
+    head += ["--model", str(MODELS / "nominal.toml"), "--dexels", "100x15"]
+    sel = CliRunner().invoke(
+        main,
+        [*head, "--select", "--candidates", "SpindleRunout,ToolWear", "-o", str(tmp_path / "s")],
+    )
+    assert sel.exit_code == 0, sel.output
+    steps = json.loads((tmp_path / "s" / "diagnosis.json").read_text())["steps"]
+    assert [s["added"] for s in steps] == ["", "SpindleRunout"] and not steps[-1]["systematic"]
+    both = CliRunner().invoke(
+        main, [*head, "--select", "--add", "ToolWear", "-o", str(tmp_path / "b")]
+    )
+    assert both.exit_code == 2 and "'--select'" in both.output and "--add" in both.output
 
 
 def test_rejections_that_cluster_are_named_a_failing_region_and_listed(default_cut, tmp_path):
@@ -707,3 +722,62 @@ def test_posterior_probabilities_follow_the_evidence():
     assert p0 == 0.0 and p[0] == pytest.approx(1 / (1 + np.exp(-5)))
     p0, p = posterior([])
     assert p0 == 1.0 and p.size == 0
+
+
+@pytest.mark.slow
+def test_selection_finds_two_hidden_effects_and_adds_nothing_to_a_control():
+    """Forward selection: runout and tilt hidden together are added one after the other
+    until the residual is at the floor; on a cut with nothing hidden nothing is added."""
+    from compensation.diagnose import select_effects
+
+    part, cell, program, model, _ = setup()
+    kw = {"program": program, "dexels": DEXELS, "cache": CACHE}
+    hidden = [SpindleRunout(runout=0.08), SpindleTilt(ax=4e-3, ay=-3e-3)]
+    sim, _ = run("xiong2020-blade", model, hidden, seed=9)
+    res = select_effects(part, cell, sim.points, model, **kw)
+    assert set(res.added) == {"SpindleRunout", "SpindleTilt"} and len(res.steps) == 3
+    assert not res.steps[-1].systematic and res.steps[-1].rms < 0.2 * res.steps[0].rms
+    sim, _ = run("xiong2020-blade", model, [], seed=777)
+    control = select_effects(part, cell, sim.points, model, **kw)
+    assert control.added == () and not control.steps[0].systematic
+
+
+def test_selection_drops_an_effect_the_data_no_longer_need(monkeypatch):
+    """The backward check, on a stand-in diagnosis whose outcome is set per model: A is
+    proposed first, then B; with B in, the model without A has the lower BIC, so A goes;
+    A proposed again is not re-added."""
+    import compensation.diagnose.refit as refit
+
+    base = setup()[3]
+    A, B = "SpindleTilt", "SpindleRunout"
+    table = {  # extra effects -> (systematic, proposed, BIC)
+        frozenset(): (True, A, 100.0),
+        frozenset({A}): (True, B, 60.0),
+        frozenset({A, B}): (True, "ToolWear", 40.0),
+        frozenset({B}): (True, A, 39.0),
+    }
+
+    @dataclasses.dataclass
+    class Stand:
+        model: object
+        systematic: bool
+        proposed: str | None
+        bic: float
+        fitted: dict = dataclasses.field(default_factory=dict)
+        rms: float = 0.0
+        moran_z: float = 0.0
+        offset_z: float = 0.0
+
+        def start_for(self, name):
+            return {}
+
+    def fake(part, cell, points, model, **kw):
+        extra = frozenset(model.effects) - frozenset(base.effects)
+        systematic, proposed, b = table[extra]
+        return Stand(model, systematic, proposed if kw.get("candidates") != [] else None, b)
+
+    monkeypatch.setattr(refit, "diagnose", fake)
+    res = refit.select_effects(None, None, None, base, program=object(), measurement=object())
+    assert res.added == (A, B, f"drop {A}")
+    assert set(res.steps[-1].model.effects) - set(base.effects) == {B}
+    assert [r["added"] for r in res.table()] == ["", A, B, f"drop {A}"]

@@ -47,7 +47,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "diagnose": (
         "compensation.cli.diagnose:diagnose",
         "Compare a model with a measured part: residual map, where the model fails, which "
-        "effect is missing (ranked by BIC), confusable effects; --add refits step by step.",
+        "effect is missing (ranked by BIC), confusable effects; --add refits step by step, "
+        "--select chooses the effects to add.",
     ),
     "ilc": (
         "compensation.cli.ilc:ilc",

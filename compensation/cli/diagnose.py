@@ -70,6 +70,12 @@ def _check_effects(model, model_file, add, candidates: str) -> list[str] | None:
     metavar="EFFECT",
     help="Add this effect (all parameters fitted) and refit; repeatable, in order.",
 )
+@click.option(
+    "--select",
+    is_flag=True,
+    help="Add the proposed effects one by one (dropping one the data no longer need) until "
+    "the residual is at the floor.",
+)
 @setting(
     "--dexels",
     type=Grid(example="200x30", bytes_per_point=BYTES_PER_DEXEL, what="dexel grid"),
@@ -77,11 +83,14 @@ def _check_effects(model, model_file, add, candidates: str) -> list[str] | None:
     help="Dexel grid of the model's cut simulation.",
 )
 @out_option(Path("out/diagnosis"), "Output folder.")
-def diagnose(points_file, part_file, cell_file, model_file, candidates, add, dexels, out_dir):
+def diagnose(
+    points_file, part_file, cell_file, model_file, candidates, add, select, dexels, out_dir
+):
     """Compare a model with a measured part: residual map, where the model fails, which
-    effect is missing (ranked by BIC), confusable effects; --add refits step by step."""
+    effect is missing (ranked by BIC), confusable effects; --add refits step by step,
+    --select chooses the effects to add."""
     from cam.part import load_part
-    from compensation.diagnose import add_and_refit, write_diagnosis
+    from compensation.diagnose import add_and_refit, select_effects, write_diagnosis
     from compensation.diagnose import diagnose as run
     from compensation.model import load_model
     from metrology.importers import load_points
@@ -92,11 +101,16 @@ def diagnose(points_file, part_file, cell_file, model_file, candidates, add, dex
     cell = load_cell_for_part(cell_file, part)
     model = load_model(model_file)
     points = load_points(points_file, datums=[d.name for d in part.datums])
+    if add and select:
+        raise click.BadParameter("cannot be combined with --add", param_hint="'--select'")
     cand = _check_effects(model, model_file, add, candidates)
     with click.progressbar(length=1 + len(add), label="diagnosing") as bar:
         try:
             if add:
                 res = add_and_refit(part, cell, points, model, add, candidates=cand, dexels=grid)
+                last, refit = res.steps[-1], res
+            elif select:
+                res = select_effects(part, cell, points, model, candidates=cand, dexels=grid)
                 last, refit = res.steps[-1], res
             else:
                 last, refit = run(part, cell, points, model, candidates=cand, dexels=grid), None
@@ -107,7 +121,7 @@ def diagnose(points_file, part_file, cell_file, model_file, candidates, add, dex
         bar.update(1 + len(add))
     files = write_diagnosis(refit or last, out_dir)
     print_diagnosis(refit.steps[0] if refit else last, refit)
-    if refit:
+    if refit and len(refit.steps) > 1:
         click.echo("after the added effect(s):")
         print_diagnosis(last)
     for f in files:

@@ -76,7 +76,7 @@ from compensation.diagnose.noise import (
 )
 from compensation.diagnose.outliers import clustered_rejections, rejected_points
 from compensation.diagnose.profile import PROFILE_POINTS, is_scale, scale_profile
-from compensation.diagnose.refit import Refit, add_and_refit
+from compensation.diagnose.refit import SELECT_STEPS, Refit, add_and_refit, select_effects
 from compensation.diagnose.report import (
     diagnosis_text,
     maps_png,
@@ -105,6 +105,7 @@ __all__ = [
     "GN_MAX_NFEV",
     "HINT_WINDOW",
     "PROFILE_POINTS",
+    "SELECT_STEPS",
     "Z_CRIT",
     "Candidate",
     "Comparison",
@@ -161,6 +162,7 @@ __all__ = [
     "rejection_words",
     "reproduce",
     "scale_profile",
+    "select_effects",
     "suggestion",
     "time_factor",
     "verdict",

@@ -123,6 +123,7 @@ class Diagnosis:
     rejected: tuple[dict, ...] = ()  # gross outliers (outliers.rejected_points), not fitted
     rejection_regions: tuple[dict, ...] = ()  # where the rejections cluster (with "text")
     probability_model: float = float("nan")  # P(nothing missing) beside the candidates'
+    bic: float = float("nan")  # of the model's fit (its free parameters counted)
 
     @property
     def subset(self) -> bool:
@@ -176,6 +177,7 @@ class Diagnosis:
             ],
             "confusable": [{**c, "pair": list(c["pair"])} for c in self.confusable],
             "probability_model": self.probability_model,
+            "bic": self.bic,
             "rejected": list(self.rejected),
             "rejection_regions": [
                 {**r, "u": list(r["u"]), "v": list(r["v"]), "errors_mm": list(r["errors_mm"])}
@@ -517,6 +519,7 @@ def diagnose(
         rejected=rejected,
         rejection_regions=rejection_regions,
         probability_model=p_model if ranked else float("nan"),
+        bic=cmp.bic,
     )
 
 

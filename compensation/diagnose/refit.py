@@ -10,19 +10,24 @@ from compensation.model import Model
 from metrology.report import measure
 from robotprog.program import nominal_program
 
-__all__ = ["Refit", "add_and_refit"]
+__all__ = ["SELECT_STEPS", "Refit", "add_and_refit", "select_effects"]
+
+SELECT_STEPS = 4  # effects added at most by select_effects
 
 
 @dataclass(frozen=True, eq=False)
 class Refit:
-    """Diagnoses of the model and of the model with each added effect, in order."""
+    """Diagnoses of the model and of the model after each step, in order; ``added`` names
+    each step: the effect it added (add and refit, a selection's forward step) or "drop
+    NAME" (a selection's backward step)."""
 
     steps: tuple[Diagnosis, ...]
     added: tuple[str, ...]
 
     def table(self) -> list[dict]:
-        """One row a step: the model's name, the effect added ("" first), the residual's RMS
-        (mm), Moran Z and datum-frame offset z, whether it is systematic."""
+        """One row a step: the model's name, the step ("" first: the effect added, or "drop
+        NAME"), the residual's RMS (mm), Moran Z and datum-frame offset z, whether it is
+        systematic."""
         return [
             {
                 "model": d.model.name,
@@ -55,3 +60,49 @@ def add_and_refit(part, cell, points, model: Model, add, **kw) -> Refit:
             )
         )
     return Refit(tuple(steps), tuple(add))
+
+
+def select_effects(part, cell, points, model: Model, *, max_steps: int = SELECT_STEPS, **kw):
+    """Forward selection with a backward check: while the diagnosis finds a systematic
+    residual and proposes an effect, add it (refitted as in :func:`add_and_refit`); after
+    each addition, drop any effect added earlier whose removal does not raise the model's
+    BIC (the data do not need it once the new one is in). Stops at the floor, when nothing
+    is proposed, when the proposal was dropped before, or after ``max_steps`` additions.
+    Returns the path as a :class:`Refit` (``added``: "NAME" or "drop NAME" per step)."""
+    program = kw.pop("program", None) or nominal_program(part, cell)
+    meas = kw.pop("measurement", None) or measure(part, points)
+    common = dict(program=program, measurement=meas, **kw)
+    steps = [diagnose(part, cell, points, model, **common)]
+    actions: list[str] = []
+    current, added, dropped = model, [], set()
+    while len(added) < max_steps:
+        last = steps[-1]
+        name = last.proposed
+        if not last.systematic or name is None or name in dropped:
+            break
+        current = current.with_effect(name)
+        steps.append(diagnose(part, cell, points, current, start=last.start_for(name), **common))
+        actions.append(name)
+        added.append(name)
+        quick = {**common, "candidates": [], "check_top": False}  # the model's fit alone
+        for earlier in added[:-1]:
+            without = current.without_effect(earlier)
+            start = _fitted_start(steps[-1], exclude=earlier)
+            if diagnose(part, cell, points, without, start=start, **quick).bic <= steps[-1].bic:
+                current = without
+                added.remove(earlier)
+                dropped.add(earlier)
+                steps.append(diagnose(part, cell, points, without, start=start, **common))
+                actions.append(f"drop {earlier}")
+    return Refit(tuple(steps), tuple(actions))
+
+
+def _fitted_start(d: Diagnosis, exclude: str) -> dict[tuple[str, str], float]:
+    """{(effect, param): value} of the fitted parameters of diagnosis ``d``, less those of
+    effect ``exclude``: where the model without it starts its refit."""
+    out = {}
+    for key, (value, _, _) in d.fitted.items():
+        effect, param = key.split(".", 1)
+        if effect != exclude:
+            out[(effect, param)] = float(value)
+    return out

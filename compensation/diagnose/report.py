@@ -179,10 +179,16 @@ def write_diagnosis(d: Diagnosis | Refit, out_dir) -> list[Path]:
         summary["steps"] = [
             {"added": a, **s.summary()} for s, a in zip(refit.steps, added, strict=True)
         ]
-        heads = [
-            f"step {k}: {'the model' if not a else 'with ' + ', '.join(added[1 : k + 1])}"
-            for k, a in enumerate(added)
-        ]
+        base = set(first.model.effects)
+
+        def head(k: int, step) -> str:
+            if k == 0:
+                return "step 0: the model"
+            extra = [e for e in step.model.effects if e not in base]
+            dropped = f"{added[k]}, " if added[k].startswith("drop ") else ""
+            return f"step {k}: {dropped}{'with ' + ', '.join(extra) if extra else 'the model'}"
+
+        heads = [head(k, st) for k, st in enumerate(refit.steps)]
         parts = [diagnosis_text(s) for s in refit.steps[:-1]] + [text]
         text = "\n".join(f"== {h}\n{t}" for h, t in zip(heads, parts, strict=True))
     rows = ["u,v,x,y,z,measured_mm,predicted_mm,residual_mm"] + [
