@@ -403,10 +403,11 @@ def compare(obs: Observation, fit: ModelFit, noise: NoiseModel) -> Comparison:
         p = fit.effects[i].params[k]
         val = fit.effects[i].theta[k] + fit.base.coef_[j]
         m_i = sum(1 for f in fit.free if f[0] == i)
-        sd = math.sqrt(max(fit.base.cov_[j, j], 0))
-        fitted[nm] = interval(val, sd, n - q, *p.bounds, m_i)
         if is_scale(p):
             fitted[nm] = profile_interval(fit, j, noise, m_i)
+        else:
+            sd = math.sqrt(max(fit.base.cov_[j, j], 0))
+            fitted[nm] = interval(val, sd, n - q, *p.bounds, m_i)
     return Comparison(
         residual=resid,
         predicted=obs.y - resid,
