@@ -304,14 +304,16 @@ def configured(part, cell, exp: Experiment):
 
 
 def diagnosis_runs(part, cell, m: Measurement, progress=None):
-    """The cut runs of measurement ``m`` as the diagnosis takes them
-    (:class:`compensation.diagnose.RunPoints`): each run's points, its cell and program as
+    """The runs of measurement ``m`` as the diagnosis takes them
+    (:class:`compensation.diagnose.RunPoints`): each cut's points, its cell and program as
     its experiment configured them (:func:`configured`) and what the cell did before it
-    (:func:`histories`, the cut lengths from the programs). Arm runs are left out (the
-    diagnosis of a cut's surface does not use them yet). InputFileError names a points
-    file that cannot be read, IKError a configuration the cell cannot reach."""
+    (:func:`histories`, the cut lengths from the programs); each arm measurement's poses,
+    the cell and its start on the plan's clock. InputFileError names a file that cannot be
+    read or whose joints are not the cell's robot's, IKError a configuration the cell
+    cannot reach."""
     from compensation.diagnose import RunPoints
     from metrology.importers import load_points
+    from metrology.poses import read_poses
     from robotprog.execution import program_cut_length
 
     say = progress or (lambda _msg: None)
@@ -329,6 +331,13 @@ def diagnosis_runs(part, cell, m: Measurement, progress=None):
     out = []
     for run, su, h in zip(m.runs, setups, hist, strict=True):
         if su is None:
+            poses = read_poses(m.file(run))
+            nq = cell.robot.nq
+            if poses.q.shape[1] != nq:
+                raise InputFileError(
+                    m.file(run), "q", f"{poses.q.shape[1]} joints, but the cell's robot has {nq}"
+                )
+            out.append(RunPoints(poses, cell, None, h, run.label, t0=run.start_s))
             continue
         points = load_points(m.file(run), datums=[d.name for d in part.datums])
         out.append(RunPoints(points, su[0], su[1], h, run.label))

@@ -76,6 +76,16 @@ class Cell:
         T_world_part = T_world_flange @ self.T_part
         return np.linalg.inv(T_world_part) @ self.T_tool
 
+    def reflector_in_world(self, T_part_tool: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """(k, 3) mm, world frame: where a reflector at r (3,) mm on the moving body sits
+        when the tool is at T_part_tool (k, 4, 4): r in the tool frame when the robot holds
+        the spindle, in the part frame when it holds the part."""
+        r1 = np.append(np.asarray(r, float), 1.0)
+        if self.setup == "robot_holds_spindle":  # the reflector rides on the spindle
+            return np.einsum("ij,njk,k->ni", self.T_part, T_part_tool, r1)[:, :3]
+        # On the part, which the arm carries past the fixed spindle.
+        return np.einsum("ij,njk,k->ni", self.T_tool, np.linalg.inv(T_part_tool), r1)[:, :3]
+
 
 def tool_poses(tips: np.ndarray, axes: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """T_part_tool (k, 4, 4) of CL poses: origin at the tip, z = -axis (out of the tool),

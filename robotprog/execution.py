@@ -27,6 +27,7 @@ __all__ = [
     "compose_poses",
     "execute",
     "program_cut_length",
+    "still_context",
     "thermal_state",
 ]
 
@@ -124,6 +125,20 @@ class Engagement:
     down: bool
     contact_height: np.ndarray
     commanded_depth: np.ndarray | None = None
+
+
+def still_context(cell, tool, q: np.ndarray, t: np.ndarray, history: History | None):
+    """The :class:`ExecutionContext` of the arm standing at joint values q (n, nq) rad at
+    times t (n,) s, the spindle off (no wrench, no engagement), after ``history``: what a
+    tracker measurement of the arm sees."""
+    q = np.asarray(q, float)
+    n = len(q)
+    T_nom = cell.tool_in_part(cell.robot.fk_many(q))
+    length = 0.0 if history is None else history.cut_length
+    return ExecutionContext(
+        np.asarray(t, float), q, T_nom, np.full(n, length), cell, tool, np.zeros((n, 6)), None,
+        history,
+    )
 
 
 def compose_poses(T_nominal: np.ndarray, twists: list[np.ndarray]) -> np.ndarray:

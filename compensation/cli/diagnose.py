@@ -218,11 +218,15 @@ def _read_measurements(paths, part, part_file, cell):
             runs += got
         else:
             runs.append(RunPoints(load_points(path, datums=datums), label=shown(path)))
+    if runs and all(r.arm for r in runs):
+        raise InputFileError(
+            paths[0], "runs", "no cut: a diagnosis of the machined surface needs at least one"
+        )
     return runs
 
 
 def _measurement_runs(path, part, part_file, cell):
-    """The cut runs of the manifest ``path`` for the diagnosis, after checking that it is
+    """The runs of the manifest ``path`` for the diagnosis, after checking that it is
     of ``part`` and ``cell`` (InputFileError naming the field otherwise)."""
     from compensation.experiments import diagnosis_runs, load_measurement
     from robotprog.ik import IKError

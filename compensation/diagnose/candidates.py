@@ -17,7 +17,6 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from compensation.diagnose.evidence import bic, interval
-from compensation.diagnose.noise import moran_z
 from compensation.diagnose.profile import is_scale, scale_profile
 from compensation.diagnose.words import explain
 from compensation.effects.solver import BoundedGLS
@@ -158,10 +157,11 @@ def rank_candidates(names, model, cmap, resid, free, noise, tests, say):
     """(candidates best BIC first, {name: (n, p) signature columns}, {name: (n,) fitted
     signature}) of the effects ``names`` fitted to the model's residual ``resid`` (n,) mm.
     ``free`` = (Xf (n, q), lo_f, hi_f (q,)): the model's free columns and their increments'
-    bounds; ``tests`` = (Moran weights, frame rows (n, 6), the model's BIC, its residual
-    sum of squares mm^2)."""
+    bounds; ``tests`` = (the spatial test ``(resid, X) -> Moran Z``
+    (:func:`compensation.diagnose.core.spatial_test`), the model's BIC, its residual sum
+    of squares mm^2)."""
     Xf, lo_f, hi_f = free
-    weights, frame_rows, bic0, rss0 = tests
+    spatial, bic0, rss0 = tests
     n, q = resid.size, Xf.shape[1]
     ranked, sigs, fitted_sigs = [], {}, {}
     rng = np.random.default_rng(0)
@@ -210,7 +210,7 @@ def rank_candidates(names, model, cmap, resid, free, noise, tests, say):
                 n_params=pc + q,
                 rms_after=float(np.sqrt(rss / n)),
                 rms_in_frame_after=noise.rms_in_frame(fit.residual_),
-                z_after=moran_z(fit.residual_, weights, fit.jac_, frame_rows, noise),
+                z_after=spatial(fit.residual_, fit.jac_),
                 offset_z_after=noise.frame_z(fit.residual_),
                 share=float(max(0.0, 1 - rss / rss0)) if rss0 > 0 else 0.0,
                 converged=fit.success_,

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from compensation.diagnose.arm import arm_map, arm_noise, arm_predict, arm_sigma
 from compensation.diagnose.candidates import (
     Candidate,
     candidate_names,
@@ -40,6 +41,7 @@ from compensation.diagnose.noise import (
     moran_z,
     noise_covariance,
     point_noise,
+    tracker_sigma,
 )
 from compensation.diagnose.outliers import rejected_points
 from compensation.diagnose.profile import is_scale, scale_profile
@@ -131,6 +133,14 @@ class Diagnosis:
     probability_model: float = float("nan")  # P(nothing missing) beside the candidates'
     bic: float = float("nan")  # of the model's fit (its free parameters counted)
     runs: tuple[dict, ...] = ()  # per run of a measurement of several (runs.run_figures)
+
+    @property
+    def on_surface(self) -> np.ndarray:
+        """(n,) bool: the rows that are measured surface points (an arm run's rows are its
+        poses' coordinates: uv and xyz zero there)."""
+        if not any(r.get("kind") == "arm" for r in self.runs):
+            return np.ones(self.residual.size, bool)
+        return np.concatenate([np.full(r["points"], r.get("kind") != "arm") for r in self.runs])
 
     @property
     def subset(self) -> bool:
@@ -234,6 +244,7 @@ class Comparison:
     bic: float
     fitted: dict
     frame: np.ndarray | None = None  # (n, f) the directions the spatial test projects out
+    spatial: object = None  # (resid, X) -> Moran Z: the spatial test (spatial_test)
 
 
 class _Laps:
@@ -265,7 +276,14 @@ def _free_columns(cmap, effects, free):
     cols = []
     for i, k, _ in free:
         cols.append(cmap.columns(effects[i], effects[i].theta)[:, k])
-    return np.column_stack(cols) if cols else np.zeros((cmap.index.size, 0))
+    return np.column_stack(cols) if cols else np.zeros((_rows(cmap), 0))
+
+
+def _rows(cmap) -> int:
+    """The rows of a contact map, an arm run's or a stack of them."""
+    if hasattr(cmap, "maps"):
+        return sum(_rows(m) for m in cmap.maps)
+    return cmap.size if hasattr(cmap, "size") else cmap.index.size
 
 
 def _free_bounds(effects, free):
@@ -291,6 +309,16 @@ def fit_model(part, setups, model, dexels, cache, obs, noise, refine, say, start
         preds, run_effects = [], []
         for su in setups:
             effects = build_effects(current, part, su.cell)
+            if su.arm:
+                # Keyed by the run's measurement, kept with it (an id is reused once freed).
+                key = (*su.hint_extra, current.to_toml())
+                kept = cache.get(key)
+                if kept is None or kept[0] is not su.obs.m:
+                    kept = cache[key] = (su.obs.m, arm_predict(su.cell, su.obs.m, effects))
+                pred = kept[1]
+                preds.append(pred)
+                run_effects.append(effects)
+                continue
             key = (id(su.program), tuple(dexels), current.to_toml(), su.history)
             pred = cache.get(key)
             if pred is None:
@@ -315,6 +343,9 @@ def fit_model(part, setups, model, dexels, cache, obs, noise, refine, say, start
             continue
         cmaps = []
         for su, pred, eff_e in zip(setups, preds, run_effects, strict=True):
+            if su.arm:
+                cmaps.append(arm_map(su.cell, su.obs.m, pred))
+                continue
             hkey = run_hint_key(su)
             cm = contact_map(part, pred, su.obs.x_s, su.obs.n_s, eff_e, hint=cache.get(hkey))
             cache[hkey] = cm.samples[cm.index]
@@ -378,6 +409,30 @@ def profile_interval(fit: ModelFit, j: int, noise: NoiseModel, m: int = 1):
     )
 
 
+def spatial_test(obs: Observation, noise, setups=None):
+    """(test, weights, frame) of the spatial test of a residual: ``test(resid (n,), X (n,
+    q))`` its Moran Z with the constant, the frame rows and X projected out; with several
+    runs the weights are each cut's over its own points (block diagonal) and a constant per
+    run is projected out with its frame. An arm run's rows are poses, not a surface: the
+    test leaves them out (their own is the lack of fit, :meth:`ArmNoise.misfit_z`)."""
+    if setups is None or len(setups) == 1:
+        weights = inverse_distance_weights(obs.x_s)  # over the foot points (Measurement.feet)
+        frame = obs.frame_rows
+        return (lambda r, X: moran_z(r, weights, X, frame, noise)), weights, frame
+    cuts = [k for k, su in enumerate(setups) if not su.arm]
+    sls = run_slices(setups)
+    rows = np.concatenate([np.arange(sls[k].start, sls[k].stop) for k in cuts])
+    weights = block_weights([inverse_distance_weights(setups[k].obs.x_s) for k in cuts])
+    ones = block_diag([np.ones((setups[k].obs.y.size, 1)) for k in cuts])
+    frame = np.hstack([ones[:, 1:], obs.frame_rows[rows]])  # moran_z adds the first constant
+    frame = frame[:, np.any(frame != 0, axis=0)]  # the arm runs' nuisance columns
+    parts = [noise.parts[k] for k in cuts]
+    cut_noise = parts[0] if len(parts) == 1 else StackedNoise(tuple(parts))
+    if len(cuts) == len(setups):
+        return (lambda r, X: moran_z(r, weights, X, frame, noise)), weights, frame
+    return (lambda r, X: moran_z(r[rows], weights, X[rows], frame, cut_noise)), weights, frame
+
+
 def compare(obs: Observation, fit: ModelFit, noise: NoiseModel, setups=None) -> Comparison:
     """The residual of the refined model against the measurement and its tests: Moran Z
     (the constant, the frame rows and the free columns projected out) and the datum-frame
@@ -387,14 +442,13 @@ def compare(obs: Observation, fit: ModelFit, noise: NoiseModel, setups=None) -> 
     a constant per run is projected out with its frame, and the frames' chi-squares add."""
     resid = fit.base.residual_
     n, q = resid.size, fit.Xf.shape[1]
-    if setups is None or len(setups) == 1:
-        weights = inverse_distance_weights(obs.x_s)  # over the foot points (Measurement.feet)
-        frame = obs.frame_rows
-    else:
-        weights = block_weights([inverse_distance_weights(su.obs.x_s) for su in setups])
-        ones = block_diag([np.ones((su.obs.y.size, 1)) for su in setups])
-        frame = np.hstack([ones[:, 1:], obs.frame_rows])  # moran_z adds the first constant
-    z0 = moran_z(resid, weights, fit.Xf, frame, noise)
+    spatial, weights, frame = spatial_test(obs, noise, setups)
+    z0 = spatial(resid, fit.Xf)
+    arm_z = 0.0
+    if setups is not None and len(setups) > 1:
+        for su, sl, nz in zip(setups, run_slices(setups), noise.parts, strict=True):
+            if su.arm:  # an arm run's own test: its lack of fit against the tracker's noise
+                arm_z = max(arm_z, nz.misfit_z(resid[sl]))
     off0 = noise.frame_z(resid)
     fitted = {}
     for j, (i, k, nm) in enumerate(fit.free):
@@ -408,12 +462,13 @@ def compare(obs: Observation, fit: ModelFit, noise: NoiseModel, setups=None) -> 
             fitted[nm] = interval(val, sd, n - q, *p.bounds, m_i)
     return Comparison(
         frame=frame,
+        spatial=spatial,
         residual=resid,
         predicted=obs.y - resid,
         weights=weights,
         moran_z=z0,
         offset_z=off0,
-        systematic=bool(z0 >= Z_CRIT or off0 >= Z_CRIT),
+        systematic=bool(z0 >= Z_CRIT or off0 >= Z_CRIT or arm_z >= Z_CRIT),
         rss=float(resid @ resid),
         bic=bic(fit.base.rss_, n, q),
         fitted=fitted,
@@ -459,6 +514,14 @@ def diagnose(
     laps.lap("measure")  # the runs' programs are made with their set-ups, in this lap
     parts = []
     for su in setups:
+        if su.arm:  # after the cuts: the tracker's noise as their datum faces say it
+            first_m = setups[0].obs.m
+            parts.append(
+                arm_noise(
+                    su.obs, arm_sigma(tracker_sigma(first_m) or parts[0].sigma, model.path_noise)
+                )
+            )
+            continue
         sigma_w, P = point_noise(
             part,
             su.cell,
@@ -483,6 +546,9 @@ def diagnose(
     rejected, rejection_regions = [], []
     for su in setups:
         tag = {} if len(setups) == 1 else {"run": su.label}
+        if su.arm:  # gross outliers of the tracker's points of the arm
+            rejected += [{**r, **tag} for r in su.obs.m.rejected]
+            continue
         rejected += [{**r, **tag} for r in rejected_points(su.obs.m)]
         rejection_regions += [
             {**r, **tag, "text": f"{su.label}: {r['text']}" if tag else r["text"]}
@@ -503,7 +569,7 @@ def diagnose(
     names = candidate_names(model, candidates)
     ranked, sigs, fitted_sigs = [], {}, {}
     if cmp.systematic:
-        tests = (cmp.weights, cmp.frame, cmp.bic, cmp.rss)
+        tests = (cmp.spatial, cmp.bic, cmp.rss)
         free = (fit.Xf, fit.lo_f, fit.hi_f)
         ranked, sigs, fitted_sigs = rank_candidates(
             names, model, fit.cmap, cmp.residual, free, noise, tests, say

@@ -23,6 +23,7 @@ from metrology.moran import moran_residuals
 __all__ = [
     "NoiseModel",
     "StackedNoise",
+    "chi2_z",
     "datum_frame_covariance",
     "low_rank",
     "moran_z",
@@ -160,10 +161,10 @@ class NoiseModel:
     def frame_z(self, r: np.ndarray) -> float:
         """The residual's part in the datum frame's directions against what the frame's
         error explains: chi-square (r dof) turned into a one-sided normal z."""
-        return _chi2_z(*self.frame_chi2(r))
+        return chi2_z(*self.frame_chi2(r))
 
 
-def _chi2_z(q: float, dof: int) -> float:
+def chi2_z(q: float, dof: int) -> float:
     """A chi-square q with dof degrees of freedom as a one-sided normal z (0 for no dof)."""
     if dof == 0:
         return 0.0
@@ -243,7 +244,7 @@ class StackedNoise:
 
     def frame_z(self, r: np.ndarray) -> float:
         """The runs' datum-frame chi-squares summed (independent frames), as one z."""
-        return _chi2_z(*self.frame_chi2(r))
+        return chi2_z(*self.frame_chi2(r))
 
 
 def datum_frame_covariance(part, points, T_part_tracker: np.ndarray) -> np.ndarray:

@@ -39,6 +39,13 @@ def diagnosis_text(d: Diagnosis, refit: Refit | None = None) -> str:
             "  runs            (fitted jointly: the effects shared, each its own datum frame)"
         )
         for r in d.runs:
+            if r.get("kind") == "arm":  # its rows: coordinates less the placements' part
+                lines.append(
+                    f"    {r['label']:<14}{r['points']:5d} coordinates of the arm, RMS "
+                    f"{r['rms_mm'] * um:6.1f} um, noise {r['floor_mm'] * um:5.1f} um, lack of "
+                    f"fit {r['misfit_z']:5.2f} standard errors"
+                )
+                continue
             lines.append(
                 f"    {r['label']:<14}{r['points']:5d} points, RMS {r['rms_mm'] * um:6.1f} um, "
                 f"floor {r['floor_mm'] * um:5.1f} um, offset {r['offset_z']:5.2f} standard errors"
@@ -108,13 +115,12 @@ def maps_png(d: Diagnosis) -> bytes:
     from cam.errormap import png_bytes
 
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.4))
-    vals = [d.measured, d.predicted, d.residual]
-    lim = max(np.abs(np.r_[d.measured, d.predicted]).max(), 1e-6) * 1000
+    on = d.on_surface
+    uv, vals = d.uv[on], [d.measured[on], d.predicted[on], d.residual[on]]
+    lim = max(np.abs(np.r_[vals[0], vals[1]]).max(), 1e-6) * 1000
     for ax, val, title in zip(axes, vals, ["measured", "predicted", "residual"], strict=True):
-        lm = lim if title != "residual" else max(np.abs(d.residual).max() * 1000, 1e-3)
-        sc = ax.scatter(
-            d.uv[:, 0], d.uv[:, 1], c=val * 1000, cmap="RdBu_r", vmin=-lm, vmax=lm, s=30
-        )
+        lm = lim if title != "residual" else max(np.abs(vals[2]).max() * 1000, 1e-3)
+        sc = ax.scatter(uv[:, 0], uv[:, 1], c=val * 1000, cmap="RdBu_r", vmin=-lm, vmax=lm, s=30)
         fig.colorbar(sc, ax=ax, label="error (um): + undercut, - gouge")
         ax.set_xlabel("u (along the path)")
         ax.set_ylabel("v (along the ruling)")
@@ -203,14 +209,22 @@ def write_diagnosis(d: Diagnosis | Refit, out_dir) -> list[Path]:
         heads = [head(k, st) for k, st in enumerate(refit.steps)]
         parts = [diagnosis_text(s) for s in refit.steps[:-1]] + [text]
         text = "\n".join(f"== {h}\n{t}" for h, t in zip(heads, parts, strict=True))
+    on = last.on_surface  # the surface points (an arm run's rows are no points)
     rows = ["u,v,x,y,z,measured_mm,predicted_mm,residual_mm"] + [
         f"{a:.6f},{b:.6f},{x:.6f},{yy:.6f},{z:.6f},{mm:.6f},{p:.6f},{r:.6f}"
         for (a, b), (x, yy, z), mm, p, r in zip(
-            last.uv, last.xyz, last.measured, last.predicted, last.residual, strict=True
+            last.uv[on],
+            last.xyz[on],
+            last.measured[on],
+            last.predicted[on],
+            last.residual[on],
+            strict=True,
         )
     ]
     if last.runs:  # which run each point is of, first
-        labels = [r["label"] for r in last.runs for _ in range(r["points"])]
+        labels = [
+            r["label"] for r in last.runs if r.get("kind") != "arm" for _ in range(r["points"])
+        ]
         rows = ["run," + rows[0]] + [
             f"{lab},{row}" for lab, row in zip(labels, rows[1:], strict=True)
         ]

@@ -83,7 +83,10 @@ class RunPoints:
     cell it was cut in (None: the diagnosis's cell), its program (None: the part's nominal
     program in that cell), what the cell did before it (:class:`robotprog.execution.History`,
     None: cold, a new cutter), its label and a ready measurement of the points (None: align
-    and decompose them)."""
+    and decompose them). An arm run (the tracker's measurement of the arm): ``points`` a
+    :class:`metrology.poses.PoseSet`, no program, ``t0`` the run's start on the poses'
+    clock (their time stamps less t0 are the run's own time) and a ready measurement an
+    :class:`~compensation.diagnose.arm.ArmMeasurement`."""
 
     points: object
     cell: object = None
@@ -91,6 +94,14 @@ class RunPoints:
     history: object = None
     label: str = ""
     measurement: object = None
+    t0: float = 0.0
+
+    @property
+    def arm(self) -> bool:
+        """Whether this is a tracker measurement of the arm."""
+        from metrology.poses import PoseSet
+
+        return isinstance(self.points, PoseSet)
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,6 +115,11 @@ class RunSetup:
     obs: Observation
     label: str
     hint_extra: tuple = ()
+
+    @property
+    def arm(self) -> bool:
+        """Whether the run is a tracker measurement of the arm (no program, no surface)."""
+        return getattr(self.obs.m, "arm", False)
 
 
 def run_hint_key(su: RunSetup) -> tuple:
@@ -146,19 +162,50 @@ def run_slices(setups) -> list[slice]:
     return [slice(int(a), int(b)) for a, b in zip(np.r_[0, ends[:-1]], ends, strict=True)]
 
 
+def _as_runs(points, program, measurement) -> list:
+    """``points`` as a list of :class:`RunPoints`, the cuts first (an arm run's rows
+    follow the surfaces', so the first run, whose surface the report maps, is a cut).
+    ValueError without a cut."""
+    if not isinstance(points, (list, tuple)):
+        return [RunPoints(points, None, program, None, "", measurement)]
+    runs = [r for r in points if not r.arm] + [r for r in points if r.arm]
+    if runs and runs[0].arm:
+        raise ValueError(
+            "the diagnosis needs at least one cut: tracker measurements of the arm alone "
+            "say nothing about the machined surface"
+        )
+    return runs
+
+
+def _arm_measurement(part, cell, run):
+    from compensation.diagnose.arm import register_arm
+
+    if run.measurement is not None:
+        return run.measurement
+    return register_arm(cell, part.tool, run.points, run.history, run.t0)
+
+
 def setups_of(part, cell, points, program, measurement, cache) -> list[RunSetup]:
     """The runs of ``points`` (a PointSet, or a sequence of :class:`RunPoints`) observed and
-    with their programs (``program``, ``measurement``: of a single PointSet)."""
-    if not isinstance(points, (list, tuple)):
-        points = [RunPoints(points, None, program, None, "", measurement)]
+    with their programs (``program``, ``measurement``: of a single PointSet); the cuts
+    first, then the arm runs."""
+    from compensation.diagnose.arm import arm_observation
+
+    points = _as_runs(points, program, measurement)
     single = len(points) == 1
     out = []
     for k, run in enumerate(points):
         cell_k = run.cell if run.cell is not None else cell
+        label = run.label or f"run {k + 1}"
+        if run.arm:
+            am = _arm_measurement(part, cell_k, run)
+            obs = arm_observation(am)
+            out.append(RunSetup(cell_k, None, run.history, obs, label, ("arm", id(am))))
+            continue
         prog = run.program if run.program is not None else nominal_program(part, cell_k)
         obs = observe(part, run.points, run.measurement, cache)
         extra = () if single else (id(prog), k)
-        out.append(RunSetup(cell_k, prog, run.history, obs, run.label or f"run {k + 1}", extra))
+        out.append(RunSetup(cell_k, prog, run.history, obs, label, extra))
     return out
 
 
@@ -167,11 +214,12 @@ def prepared_runs(part, cell, points, program=None, measurement=None) -> list[Ru
     programs and measurements made once, for several diagnoses of the same data."""
     from metrology.report import measure as measure_points
 
-    if not isinstance(points, (list, tuple)):
-        points = [RunPoints(points, None, program, None, "", measurement)]
     out = []
-    for run in points:
+    for run in _as_runs(points, program, measurement):
         cell_k = run.cell if run.cell is not None else cell
+        if run.arm:
+            out.append(replace(run, cell=cell_k, measurement=_arm_measurement(part, cell_k, run)))
+            continue
         out.append(
             replace(
                 run,
@@ -187,17 +235,20 @@ def prepared_runs(part, cell, points, program=None, measurement=None) -> list[Ru
 
 def run_figures(setups, resid, parts) -> tuple[dict, ...]:
     """Per run: its label, points, the residual's RMS (mm), its floor (mm) and its
-    datum-frame offset z."""
+    datum-frame offset z; an arm run (its points: coordinates, three a pose) its
+    lack-of-fit z (``misfit_z``) in place of the offset."""
     out = []
     for su, sl, nz in zip(setups, run_slices(setups), parts, strict=True):
         r = resid[sl]
-        out.append(
-            {
-                "label": su.label,
-                "points": int(r.size),
-                "rms_mm": float(np.sqrt(np.mean(r**2))),
-                "floor_mm": float(nz.floor),
-                "offset_z": float(nz.frame_z(r)),
-            }
-        )
+        row = {
+            "label": su.label,
+            "points": int(r.size),
+            "rms_mm": float(np.sqrt(np.mean(r**2))),
+            "floor_mm": float(nz.floor),
+            "offset_z": float(nz.frame_z(r)),
+        }
+        if su.arm:
+            row["kind"] = "arm"
+            row["misfit_z"] = float(nz.misfit_z(r))
+        out.append(row)
     return tuple(out)

@@ -2,11 +2,12 @@
 
 Each experiment of a catalogue (a denser datum scan, the datums probed again, lines along
 the tool axis, a cut after a warm-up with a new cutter, a cut in another arm configuration,
-the same cut again) is simulated under each competing hypothesis (the model with that
-candidate added at its fitted parameters, drawn within their uncertainty) and diagnosed
-together with the runs already measured; its score is the expected probability that the
-right hypothesis then ranks first, the competing hypotheses weighted equally, per
-cost. Units: mm, s; costs in blanks and minutes of probing. The method:
+the same cut again, the arm measured with the tracker at 30 poses) is simulated under each
+competing hypothesis (the model with that candidate added at its fitted parameters, drawn
+within their uncertainty) and diagnosed together with the runs already measured; its score
+is the expected probability that the right hypothesis then ranks first, the competing
+hypotheses weighted equally, per cost; the best is the cheapest of those about as likely
+to decide as the best. Units: mm, s; costs in blanks and minutes of probing. The method:
 docs/methods/diagnosis.md, "Suggesting the next experiment".
 """
 
@@ -44,6 +45,10 @@ SEPARATED_P = 0.9  # a top candidate this probable with nothing confusable besid
 BLANK_MINUTES = 30.0
 # The default world's probing, where a suggestion has no plan to copy (its sampling).
 GRID, DATUMS = (25, 7), 48
+# The suggested arm measurement: 30 poses (five times the six joints' parameters of one
+# kinematic error) and a reflector off the tool's axis and behind its tip, where a nest
+# on the spindle housing sits (tool frame, mm): free choices, stated in the plan.
+ARM_POSES, ARM_REFLECTOR = 30, (0.0, 80.0, -150.0)
 
 
 @dataclass(frozen=True)
@@ -109,6 +114,12 @@ def catalogue(grid=GRID, datums=DATUMS) -> list[tuple[str, str, tuple[Experiment
             "a cut with the arm turned 30 degrees about the tool axis",
             (replace(base, phi_deg=30.0),),
         ),
+        (
+            "arm-poses",
+            f"the arm measured with the tracker at {ARM_POSES} poses, a reflector on the "
+            + "spindle (no cut)",
+            (Experiment("next", "arm", poses=ARM_POSES, reflector_mm=ARM_REFLECTOR),),
+        ),
     ]
 
 
@@ -170,13 +181,19 @@ def new_runs(part, cell, world, exps, session: int, setups=None) -> list[RunPoin
     if setups is None:
         setups = []
     if len(setups) != len(pr.measurement.runs):  # first call: configure and keep them
-        setups[:] = [configured(part, cell, r.experiment) for r in pr.measurement.runs]
-    lengths = [program_cut_length(prog, part) for _, prog in setups]
+        setups[:] = [
+            configured(part, cell, r.experiment) if r.experiment.kind == "cut" else (cell, None)
+            for r in pr.measurement.runs
+        ]
+    lengths = [0.0 if prog is None else program_cut_length(prog, part) for _, prog in setups]
     hs = histories(pr.measurement.runs, lengths)
-    return [
-        RunPoints(sim.points, c, prog, h, f"next:{r.label}")
-        for r, sim, (c, prog), h in zip(pr.measurement.runs, pr.results, setups, hs, strict=True)
-    ]
+    out = []
+    for r, res, (c, prog), h in zip(pr.measurement.runs, pr.results, setups, hs, strict=True):
+        if prog is None:  # an arm measurement: its poses, on the plan's clock
+            out.append(RunPoints(res.poses, c, None, h, f"next:{r.label}", t0=r.start_s))
+        else:
+            out.append(RunPoints(res.points, c, prog, h, f"next:{r.label}"))
+    return out
 
 
 def suggest(
@@ -192,7 +209,8 @@ def suggest(
     progress=None,
 ) -> list[Suggestion]:
     """The catalogued experiments (``keys``: a subset by key) scored for diagnosis ``d``
-    of ``points`` (a PointSet or the runs of a measurement), best score first: each
+    of ``points`` (a PointSet or the runs of a measurement), best first (the best score
+    among those whose ``p_right`` is within one simulation of the highest): each
     simulated ``seeds`` times under each competing hypothesis and diagnosed with the runs
     measured (only the competitors as candidates, the linearised ranking); ``dt`` s per
     probed point. Empty when the first candidate is separated already."""
@@ -250,17 +268,24 @@ def suggest(
         if len(hits) < len(comp):
             continue  # not feasible in this cell
         p = float(sum(w * hits[c.name] for w, c in zip(weights, comp, strict=True)))
+        cuts = [e for e in exps if e.kind == "cut"]
         n_points = sum(
             (e.n_u or GRID[0]) * (e.n_v or GRID[1])
             + e.axis_lines * e.axis_points
             + len(part.datums) * (e.datum_points or DATUMS) * (2 if e.datums_again else 1)
-            for e in exps
+            for e in cuts
         )
-        minutes = n_points * dt / 60.0
-        blanks = len(exps)
+        arm_s = sum(e.poses * e.dwell_s for e in exps if e.kind == "arm")
+        minutes = (n_points * dt + arm_s) / 60.0
+        blanks = len(cuts)
         cost = blanks + minutes / BLANK_MINUTES
         out.append(Suggestion(key, words, exps, blanks, minutes, p, hits, p / cost, failed))
-    out.sort(key=lambda s: (-s.score, s.key))
+    # The cheapest of those about as likely to decide as the best (within one simulation
+    # of it, the scores' resolution): a cheap experiment that decides less often is no
+    # bargain when the question stays open after it.
+    step = 1.0 / (seeds * len(comp))
+    best = max((s.p_right for s in out), default=0.0)
+    out.sort(key=lambda s: (s.p_right < best - step - 1e-9, -s.score, s.key))
     return out
 
 

@@ -76,6 +76,12 @@ class Effect(ABC):
     # named candidates until a measurement of several experiments separates them.
     default_candidate: ClassVar[bool] = True
 
+    @property
+    def moves_still_arm(self) -> bool:
+        """Whether the effect moves the tool of the still arm, the spindle off (what a
+        tracker measurement of the arm sees): tool-pose effects not tied to cutting."""
+        return self.stage == "tool_pose" and not self.cutting_only
+
     def __init__(self, **values: float) -> None:
         names = {p.name for p in self.params}
         unknown = set(values) - names

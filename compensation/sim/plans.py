@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cam import atomic, se3
+from cam import atomic
 from compensation.experiments import (
     Experiment,
     Measurement,
@@ -31,7 +31,7 @@ from compensation.experiments import (
 from compensation.sim.cut import Probing, Simulation, simulate, write_simulation
 from compensation.sim.world import World, reseeded
 from metrology.poses import PoseSet, write_poses
-from robotprog.execution import ExecutionContext, History, compose_poses, program_cut_length
+from robotprog.execution import History, compose_poses, program_cut_length, still_context
 from robotprog.ik import IKError
 
 __all__ = [
@@ -97,22 +97,10 @@ def measure_arm(
     part file's cutter."""
     n = len(q)
     t = exp.dwell_s * (np.arange(n) + 1.0)  # measured at the end of each dwell
-    T_nom = cell.tool_in_part(cell.robot.fk_many(q))
-    ctx = ExecutionContext(
-        t, q, T_nom, np.full(n, history.cut_length), cell, tool, np.zeros((n, 6)), None, history
-    )
-    twists = [
-        w.effect.apply(ctx)
-        for w in world.effects
-        if w.effect.stage == "tool_pose" and not w.effect.cutting_only
-    ]
-    T_act = compose_poses(T_nom, twists)
-    r = np.append(np.asarray(exp.reflector_mm, float), 1.0)
-    if cell.setup == "robot_holds_spindle":  # the reflector rides on the spindle
-        p_world = np.einsum("ij,njk,k->ni", cell.T_part, T_act, r)[:, :3]
-    else:  # on the part, which the arm carries past the fixed spindle
-        T_world_part = cell.T_tool @ se3.invert(T_act)
-        p_world = np.einsum("nij,j->ni", T_world_part, r)[:, :3]
+    ctx = still_context(cell, tool, q, t, history)
+    twists = [w.effect.apply(ctx) for w in world.effects if w.effect.moves_still_arm]
+    T_act = compose_poses(ctx.T_part_tool, twists)
+    p_world = cell.reflector_in_world(T_act, exp.reflector_mm)
     probe = world.tracker.reflector(p_world, rng)
     labels = tuple(f"P{i + 1:03d}" for i in range(n))
     poses = PoseSet(labels, q, probe.measured, t0 + t, "tracker", tuple(exp.reflector_mm))
@@ -167,8 +155,10 @@ def run_plan(part, cell, world: World, plan: Plan, progress=None) -> PlanRun:
         else:
             say(f"measure the arm ({exp.name})")
             rng = np.random.default_rng(run_seed(world, k, plan.session))
-            if base_q is None:  # an arm measurement before any cut: about the first cut's arm
-                first = next(e for e in plan.experiments if e.kind == "cut")
+            if base_q is None:  # before any cut: about the first cut's arm (or the part's)
+                first = next(
+                    (e for e in plan.experiments if e.kind == "cut"), Experiment("part", "cut")
+                )
                 base_q = configured(part, cell, first)[1].q.mean(axis=0)
             q = arm_poses(cell, base_q, exp, rng)
             run = Run(exp, Path(exp.name) / "poses.csv", clock, clock + exp.dwell_s * exp.poses)

@@ -9,8 +9,9 @@ to 8 times the floor (its signature's RMS at the measured points), in a world of
 effects with path noise and no gross outliers. Per case: one cut diagnosed (the truth
 first, or named beside the first; a verdict naming one effect alone, wrong); when the first
 does not stand alone, the suggested experiment (``--suggest``'s scoring) run in the same
-world and diagnosed with the first cut (the truth first; for a pair, both found by the
-selection); the residual at the floor with the truth added.
+world and diagnosed with the first cut (the truth first), for a pair up to two, the
+second suggested after the first (both found by the selection); the residual at the
+floor with the truth added.
 """
 
 from __future__ import annotations
@@ -160,17 +161,20 @@ def run_case(case) -> dict:
         "systematic": d.systematic,
     }
     first = RunPoints(sim.points, cell, program, None, "first")
-    if d.candidates and not separated(d):
-        ranked = suggest(part, cell, sim.points, d, dexels=DEXELS, seeds=seeds)
-        row["suggested"] = ranked[0].key if ranked else None
-        runs = [first]
-        if ranked:
-            runs += new_runs(part, cell, world, ranked[0].experiments, session=1)
-    else:
-        row["suggested"] = None
-        runs = [first]
+    # Up to one suggested experiment for one hidden effect, two for a pair (the second
+    # suggested after diagnosing the first with the cut), each a session of its own.
+    runs, dj, suggested = [first], d, []
+    for k in range(len(truth)):
+        if not dj.candidates or separated(dj):
+            break
+        ranked = suggest(part, cell, runs if k else sim.points, dj, dexels=DEXELS, seeds=seeds)
+        if not ranked:
+            break
+        suggested.append(ranked[0].key)
+        runs += new_runs(part, cell, world, ranked[0].experiments, session=k + 1)
+        dj = diagnose(part, cell, runs, model, dexels=DEXELS, cache={})
+    row["suggested"] = suggested or None
     if len(truth) == 1:
-        dj = d if len(runs) == 1 else diagnose(part, cell, runs, model, dexels=DEXELS, cache={})
         row["first_after"] = bool(dj.candidates) and dj.candidates[0].name in truth
         row["found_after"] = row["first_after"]
     else:
@@ -181,6 +185,7 @@ def run_case(case) -> dict:
         final = set(sel.steps[-1].model.effects) - set(model.effects)
         row["found_after"] = truth <= final
         row["first_after"] = row["found_after"]
+        row["selected"] = sorted(final)
         row["at_floor_after"] = not sel.steps[-1].systematic
     row["seconds"] = round(time.perf_counter() - t0, 1)
     return row
