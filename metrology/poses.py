@@ -26,7 +26,8 @@ POSES_HEADER = "# robomill-poses v1"
 class PoseSet:
     """labels (n,), q (n, nq) joint values, rad; xyz (n, 3) the reflector, mm, in
     ``frame``; t (n,) s (NaN where not stamped); reflector (3,) mm where the reflector sits
-    on the moving body (tool frame, or part frame when the robot holds the part)."""
+    on the moving body (tool frame, or part frame when the robot holds the part); u95 (n,)
+    mm the instrument's stated 95 % bound of each point's 3-D error, or None."""
 
     labels: tuple[str, ...]
     q: np.ndarray
@@ -34,6 +35,7 @@ class PoseSet:
     t: np.ndarray
     frame: str = "tracker"
     reflector: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    u95: np.ndarray | None = None
 
 
 def write_poses(path: str | Path, poses: PoseSet) -> Path:
@@ -45,13 +47,18 @@ def write_poses(path: str | Path, poses: PoseSet) -> Path:
         "# units: mm, deg",
         f"# frame: {poses.frame}",
         f"# reflector: {rx:g} {ry:g} {rz:g}",
-        ",".join(["label", *(f"q{i + 1}" for i in range(nq)), "x", "y", "z", "t"]),
+        ",".join(
+            ["label", *(f"q{i + 1}" for i in range(nq)), "x", "y", "z", "t"]
+            + ([] if poses.u95 is None else ["u95"])
+        ),
     ]
     qd = np.degrees(poses.q)
     for k, lab in enumerate(poses.labels):
         t = poses.t[k]
         cells = [lab, *(f"{v:.6f}" for v in qd[k]), *(f"{v:.6f}" for v in poses.xyz[k])]
         cells.append("" if not np.isfinite(t) else f"{t:.3f}")
+        if poses.u95 is not None:
+            cells.append(f"{poses.u95[k]:.6f}")
         lines.append(",".join(cells))
     return atomic.write_text(path, "\n".join(lines) + "\n")
 
@@ -76,27 +83,40 @@ def read_poses(path: str | Path) -> PoseSet:
         cells = [c.strip() for c in line.split(",")]
         if header is None:
             header = cells
-            nq = len(header) - 5
+            has_u = bool(header) and header[-1] == "u95"
+            nq = len(header) - 5 - has_u
             want = ["label", *(f"q{i + 1}" for i in range(nq)), "x", "y", "z", "t"]
+            want += ["u95"] if has_u else []
             if nq < 1 or header != want:
                 raise InputFileError(
-                    path, "", f"header must be {','.join(want[:2])},...,q<n>,x,y,z,t", no
+                    path, "", f"header must be {','.join(want[:2])},...,q<n>,x,y,z,t[,u95]", no
                 )
             continue
         if len(cells) != len(header):
             raise InputFileError(
                 path, "", f"{len(cells)} columns where the header has {len(header)}", no
             )
+        end = len(cells) - 1 - has_u  # the time's column
         try:
-            values = [float(c) for c in cells[1:-1]]
-            t = float(cells[-1]) if cells[-1] else math.nan
+            values = [float(c) for c in cells[1:end]]
+            t = float(cells[end]) if cells[end] else math.nan
         except ValueError:
             raise InputFileError(
                 path, "", "joint values and coordinates must be numbers", no
             ) from None
         if not all(math.isfinite(v) for v in values):
             raise InputFileError(path, "", "joint values and coordinates must be finite", no)
-        rows.append((cells[0], values, t, no))
+        u = math.nan
+        if has_u:
+            try:
+                u = float(cells[-1])
+            except ValueError:
+                u = math.nan
+            if not (math.isfinite(u) and u > 0):
+                raise InputFileError(
+                    path, "u95", f"must be a number of mm above 0, got {cells[-1]!r}", no
+                )
+        rows.append((cells[0], values, t, no, u))
     if header is None or not rows:
         raise InputFileError(path, "", "no poses (a header line and one row per pose)")
     labels = [r[0] for r in rows]
@@ -114,7 +134,7 @@ def read_poses(path: str | Path) -> PoseSet:
         raise InputFileError(
             path, "reflector", f"needs three numbers x y z (mm), got {refl!r}", rline
         ) from None
-    nq = len(header) - 5
+    nq = len(header) - 5 - has_u
     arr = np.array([r[1] for r in rows], float)
     return PoseSet(
         tuple(labels),
@@ -123,4 +143,5 @@ def read_poses(path: str | Path) -> PoseSet:
         np.array([r[2] for r in rows], float),
         meta.get("frame", ("tracker", None))[0],
         reflector,
+        np.array([r[4] for r in rows], float) if has_u else None,
     )

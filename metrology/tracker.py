@@ -96,13 +96,19 @@ class Tracker:
             t=t0 + self.dt * np.arange(len(p)),
         )
 
+    def mpe_at(self, points_world: np.ndarray) -> np.ndarray:
+        """(n,) mm: the stated accuracy (MPE, a 95 % bound of the 3-D error) of a reflector
+        measured at points (n, 3), world frame: what the tracker's software exports as U95."""
+        centre = se3.apply(se3.invert(self.T_world_tracker), np.asarray(points_world, float))
+        return self.mpe_const + self.mpe_per_m * np.linalg.norm(centre, axis=1) / 1000.0
+
     def reflector(self, points_world: np.ndarray, rng: np.random.Generator) -> ProbeResult:
         """Measure reflectors (SMRs) at points (n, 3), world frame: the tracker's own
         error only (no T-probe, no ball radius), gross outliers at ``outlier_rate``
         (a broken beam, a knocked nest). Times: ``dt`` apart from 0; callers set theirs."""
         T_tracker_world = se3.invert(self.T_world_tracker)
         centre = se3.apply(T_tracker_world, np.asarray(points_world, float))
-        mpe = self.mpe_const + self.mpe_per_m * np.linalg.norm(centre, axis=1) / 1000.0
+        mpe = self.mpe_at(points_world)
         noise = rng.standard_normal(centre.shape) * (mpe / CHI3_95)[:, None]
         outlier = rng.random(len(centre)) < self.outlier_rate
         direction = rng.standard_normal(centre.shape)

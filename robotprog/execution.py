@@ -136,7 +136,14 @@ def still_context(cell, tool, q: np.ndarray, t: np.ndarray, history: History | N
     T_nom = cell.tool_in_part(cell.robot.fk_many(q))
     length = 0.0 if history is None else history.cut_length
     return ExecutionContext(
-        np.asarray(t, float), q, T_nom, np.full(n, length), cell, tool, np.zeros((n, 6)), None,
+        np.asarray(t, float),
+        q,
+        T_nom,
+        np.full(n, length),
+        cell,
+        tool,
+        np.zeros((n, 6)),
+        None,
         history,
     )
 

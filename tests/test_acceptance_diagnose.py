@@ -127,8 +127,11 @@ def test_hidden_effect_named_covered_and_explained_to_the_floor():
     # drift from its first-order fit too): first 24/30 (the six misses joint offsets taken
     # for a drift (5) or a tilt, each named beside the first), named 30/30, alone and
     # wrong 0/30, covered 29/30, at the floor 30/30. Before, from the effects' defaults
-    # only: first 28/30, covered 27/30, at the floor 28/30. Ranked first from one cut in
-    # >= 90 % is what a second experiment is for.
+    # only: first 28/30, covered 27/30, at the floor 28/30. With the tool frame, gravity
+    # and backlash tried by default: first 21/30 (joint offsets taken for the tool frame,
+    # a drift or a tilt, each named beside it), named 30/30, alone and wrong 0/30,
+    # covered 29/30, at the floor 30/30. Ranked first from one cut in >= 90 % is what a
+    # second experiment is for.
     assert s["named"] >= 0.95 * s["n"], s["rows"]
     assert s["alone_wrong"] <= 0.03 * s["n"], s["rows"]
     for key in ("covered", "fixed"):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from cam import se3
-from compensation.diagnose import RunPoints, diagnose
+from compensation.diagnose import RunPoints, add_and_refit, diagnose
 from compensation.diagnose.arm import arm_map, arm_observation, arm_predict, register_arm
 from compensation.effects import (
     JointZeroOffsets,
@@ -186,6 +186,13 @@ def test_the_arm_beside_the_cut_tells_link_lengths_from_joint_offsets(link_runs)
     )
     assert arm["misfit_z"] > 2.33  # the nominal model misses the arm's error
     assert both.on_surface.sum() == one.residual.size
+    # With the link lengths added the arm's rows are at the noise its file states (u95, the
+    # tracker's MPE; the cuts' datum faces, T-probe included, say a third more).
+    res = add_and_refit(part, cell, link_runs, model, ["LinkLengthErrors"], dexels=DEXELS)
+    after = res.steps[-1].runs[1]
+    assert after["kind"] == "arm" and abs(after["misfit_z"]) < 2.33, after
+    sigma = np.sqrt(np.mean(link_runs[1].points.u95 ** 2)) / 2.7955
+    assert after["floor_mm"] == pytest.approx(np.hypot(sigma, model.path_noise[0]), rel=0.05)
 
 
 def test_a_measurement_of_the_arm_alone_is_refused(link_runs):

@@ -143,6 +143,12 @@ def test_the_arm_measured_with_the_tracker_is_forward_kinematics_of_the_true_arm
     assert np.ptp(q, axis=0).min() > np.radians(5)
     run = pr.measurement.runs[1]
     np.testing.assert_allclose(arm.poses.t - run.start_s, exp.dwell_s * np.arange(1, 8))
+    # The stated accuracy: the tracker's MPE at each point's distance from it; a noise-free
+    # simulated tracker states none.
+    dist = np.linalg.norm(want, axis=1) / 1000.0
+    tr = world.tracker
+    np.testing.assert_allclose(tr.mpe_at(p_world), tr.mpe_const + tr.mpe_per_m * dist)
+    assert arm.poses.u95 is None
 
 
 def test_histories_follow_the_runs_on_the_clock():
@@ -329,6 +335,16 @@ def test_poses_files_round_trip_and_refuse_bad_rows(tmp_path):
     (tmp_path / "dup.csv").write_text("\n".join([*lines, lines[-1]]) + "\n")
     with pytest.raises(InputFileError, match="label 'P2' is used twice"):
         read_poses(tmp_path / "dup.csv")
+    # The instrument's stated accuracy per point, when it gives one.
+    stated = replace(ps, u95=np.array([0.031, 0.027]))
+    f = write_poses(tmp_path / "u95.csv", stated)
+    assert f.read_text().splitlines()[4].endswith(",t,u95")
+    np.testing.assert_allclose(read_poses(f).u95, [0.031, 0.027], atol=1e-9)
+    assert read_poses(tmp_path / "poses.csv").u95 is None
+    rows = f.read_text().splitlines()
+    (tmp_path / "u0.csv").write_text("\n".join([*rows[:-1], rows[-1].rsplit(",", 1)[0] + ",0"]))
+    with pytest.raises(InputFileError, match=r"u0.csv:7: u95: must be a number of mm above 0"):
+        read_poses(tmp_path / "u0.csv")
 
 
 def test_simulate_with_a_plan_writes_the_manifest_and_refuses_a_bad_plan(tmp_path):

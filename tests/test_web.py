@@ -732,20 +732,25 @@ ay = -3e-3
 
 
 def coarse_backend():
-    """compensation.diagnose with every diagnosis on the coarse dexel grid; ``selections``
-    keeps the keyword arguments of each ``select_effects`` call."""
+    """compensation.diagnose with every diagnosis on the coarse dexel grid and the
+    candidates of two steps (tests/test_diagnose.py, ``two_step``: the tool frame's error
+    would explain the hidden tilt with runout at once); ``selections`` keeps the keyword
+    arguments of each ``select_effects`` call."""
     from functools import partial
     from types import SimpleNamespace
 
     import compensation.diagnose as cd
+    from tests.test_diagnose import setup, two_step
+
+    cands = two_step(setup()[3])
 
     def select_effects(*args, **kw):
         backend.selections.append(kw)
-        return cd.select_effects(*args, dexels=SELECT_DEXELS, **kw)
+        return cd.select_effects(*args, dexels=SELECT_DEXELS, candidates=cands, **kw)
 
     backend = SimpleNamespace(
         load_model=cd.load_model,
-        diagnose=partial(cd.diagnose, dexels=SELECT_DEXELS),
+        diagnose=partial(cd.diagnose, dexels=SELECT_DEXELS, candidates=cands),
         select_effects=select_effects,
         SELECT_STEPS=cd.SELECT_STEPS,
         selections=[],
@@ -791,6 +796,7 @@ def test_select_effects_finds_two_hidden_effects_as_the_cli_does(select_data, tm
     from itertools import pairwise
 
     from compensation.diagnose import select_effects
+    from tests.test_diagnose import two_step
     from web.panels import diagnosis_markdown
 
     ws, backend = _selecting(select_data, tmp_path, "two-hidden")
@@ -823,6 +829,7 @@ def test_select_effects_finds_two_hidden_effects_as_the_cli_does(select_data, tm
         program=ws.program,
         measurement=ws.measurement,
         dexels=SELECT_DEXELS,
+        candidates=two_step(model0),
     )
     assert [h[0] for h in new] == [f"+ {a}" for a in ref.added]
     assert ws.diagnosis.rms == pytest.approx(ref.steps[-1].rms, rel=0, abs=1e-9)

@@ -50,3 +50,17 @@ def test_a_plugins_explain_hook_gives_the_reading():
 )
 def test_first_sentence(doc, first):
     assert first_sentence(doc) == first
+
+
+def test_every_repeatable_library_effect_has_words_of_its_own():
+    """A library effect is read in the report's words, its fitted values in them, not by
+    the docstring fallback (which names the class and repeats its parameters)."""
+    from compensation.effects import EFFECTS, PathRepeatability
+
+    for cls in EFFECTS:
+        if cls is PathRepeatability:  # noise, never a candidate
+            continue
+        values = {p.name: 0.4 * p.bounds[1] or 1e-3 for p in cls.params}
+        text = explain(cls.__name__, cls, values)
+        assert not text.startswith(f"consistent with {cls.__name__} ("), text
+        assert "consistent with" in text, text

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cam import se3
+from cam.stats import CHI3_95
 from compensation.diagnose.noise import NoiseModel, chi2_z
 from compensation.diagnose.runs import Observation
 from metrology.align.coarse import rigid_fit
@@ -64,6 +65,15 @@ class ArmMeasurement:
     reflector: np.ndarray
     rejected: tuple[dict, ...] = ()
     arm = True  # what tells a run's measurement from a cut's
+
+    def stated_sigma(self) -> float | None:
+        """The tracker's per-axis noise (mm) its poses file states (``u95``, a 95 % bound
+        of the 3-D error: RMS over the kept poses over sqrt(chi2_3(0.95))), or None."""
+        u = self.points.u95
+        if u is None:
+            return None
+        s = float(np.sqrt(np.mean(np.asarray(u, float)[self.keep] ** 2))) / CHI3_95
+        return s if s > 0 else None
 
     def rows(self, v: np.ndarray) -> np.ndarray:
         """(3 k - 9, ...) the run's rows of coordinates v (3 k, ...) (pose-major x y z):
@@ -196,8 +206,9 @@ def arm_noise(obs: Observation, sigma: float) -> ArmNoise:
 
 
 def arm_sigma(tracker: float, path_noise) -> float:
-    """The white noise (mm) of an arm run's coordinates: the tracker's (the cuts' datum
-    faces say it) and the model's stated path repeatability in quadrature (its wander's
+    """The white noise (mm) of an arm run's coordinates: the tracker's (as its poses file
+    states it, else as the cuts' datum faces say it) and the model's stated path
+    repeatability in quadrature (its wander's
     correlation time is far below the seconds between poses)."""
     path = 0.0 if path_noise is None else float(path_noise[0])
     return math.hypot(tracker, path)

@@ -514,13 +514,11 @@ def diagnose(
     laps.lap("measure")  # the runs' programs are made with their set-ups, in this lap
     parts = []
     for su in setups:
-        if su.arm:  # after the cuts: the tracker's noise as their datum faces say it
-            first_m = setups[0].obs.m
-            parts.append(
-                arm_noise(
-                    su.obs, arm_sigma(tracker_sigma(first_m) or parts[0].sigma, model.path_noise)
-                )
-            )
+        if su.arm:  # after the cuts, whose datum faces say the tracker's noise
+            tracker = su.obs.m.stated_sigma()
+            if tracker is None:
+                tracker = tracker_sigma(setups[0].obs.m) or parts[0].sigma
+            parts.append(arm_noise(su.obs, arm_sigma(tracker, model.path_noise)))
             continue
         sigma_w, P = point_noise(
             part,

@@ -39,8 +39,8 @@ EVIDENCE_BIC = 2.0  # two candidates this close in BIC are not told apart by the
 # The posterior's temperature: the likelihood raised to 1 / T, as if the points carried
 # the information of n / T independent ones (the noise model leaves correlated error
 # out). Fitted on one datum scan's acceptance pool and checked on the other's and the
-# controls (tests/benchmarks/calibration.py: 2.72 and 2.93 either way; docs/methods/
-# diagnosis.md, "Probabilities").
+# controls (tests/benchmarks/calibration.py: 2.72 and 2.93 either way, 2.64 and 2.79 with
+# ten default candidates; docs/methods/diagnosis.md, "Probabilities").
 EVIDENCE_TEMPERATURE = 2.8
 
 

@@ -29,6 +29,7 @@ from robotprog.ik import IKError
 
 __all__ = [
     "BLANK_MINUTES",
+    "COMPETING",
     "SEPARATED_P",
     "Suggestion",
     "catalogue",
@@ -46,9 +47,12 @@ BLANK_MINUTES = 30.0
 # The default world's probing, where a suggestion has no plan to copy (its sampling).
 GRID, DATUMS = (25, 7), 48
 # The suggested arm measurement: 30 poses (five times the six joints' parameters of one
-# kinematic error) and a reflector off the tool's axis and behind its tip, where a nest
-# on the spindle housing sits (tool frame, mm): free choices, stated in the plan.
-ARM_POSES, ARM_REFLECTOR = 30, (0.0, 80.0, -150.0)
+# kinematic error) spread 45 degrees about the cut's configuration (at 20, joint offsets
+# of 0.02 mrad moved the reflectors nearly rigidly, which the tracker's placement takes
+# up: measured on one pool case, first after it at 45, not at 20; the joint limits clip,
+# collisions are not checked) and a reflector off the tool's axis and behind its tip,
+# where a nest on the spindle housing sits (tool frame, mm): free choices, in the plan.
+ARM_POSES, ARM_SPREAD, ARM_REFLECTOR = 30, 45.0, (0.0, 80.0, -150.0)
 
 
 @dataclass(frozen=True)
@@ -116,14 +120,27 @@ def catalogue(grid=GRID, datums=DATUMS) -> list[tuple[str, str, tuple[Experiment
         ),
         (
             "arm-poses",
-            f"the arm measured with the tracker at {ARM_POSES} poses, a reflector on the "
-            + "spindle (no cut)",
-            (Experiment("next", "arm", poses=ARM_POSES, reflector_mm=ARM_REFLECTOR),),
+            f"the arm measured with the tracker at {ARM_POSES} poses spread {ARM_SPREAD:g} "
+            + "degrees, a reflector on the spindle (no cut)",
+            (
+                Experiment(
+                    "next",
+                    "arm",
+                    poses=ARM_POSES,
+                    spread_deg=ARM_SPREAD,
+                    reflector_mm=ARM_REFLECTOR,
+                ),
+            ),
         ),
     ]
 
 
-def competing(d: Diagnosis, most: int = 3) -> list:
+# The competing hypotheses simulated at most: with ten effects tried, three left the truth
+# out in a pool case (joint offsets fourth behind a tilt, the tool frame and a drift).
+COMPETING = 5
+
+
+def competing(d: Diagnosis, most: int = COMPETING) -> list:
     """The candidates the diagnosis cannot tell apart: its first and those named beside
     it (confusable with or not excluded by it), best first, at most ``most``."""
     if not d.candidates:
@@ -154,9 +171,11 @@ def _hypothesis_model(d: Diagnosis, cand, rng: np.random.Generator):
     return model.with_effect(cand.name, **values)
 
 
-def _world(part, cell, model, sigma_w: float, probe_radius: float, seed: int):
+def _world(part, cell, model, sigma_w: float, probe_radius: float, seed: int, arm=None):
     """A world of the model as it stands (nothing hidden), its stated path noise, and a
-    tracker whose white noise is the diagnosis's (no gross outliers)."""
+    tracker whose probing noise is the diagnosis's white noise ``sigma_w`` (no gross
+    outliers): the reflector's own share of it ``arm`` mm (a measured arm run's stated
+    noise), else half its variance (a free choice; 42 % in the default world at 2.5 m)."""
     from compensation.effects import PathRepeatability
     from compensation.sim.world import World, WorldEffect
 
@@ -166,7 +185,9 @@ def _world(part, cell, model, sigma_w: float, probe_radius: float, seed: int):
         effects.append(WorldEffect(PathRepeatability(corr_time=corr, sigma=sigma), False))
     T = np.eye(4)
     T[:3, 3] = (2500.0, -1500.0, 400.0)  # any pose: the alignment takes it out
-    tracker = Tracker(T, 0.0, 0.0, sigma_w * CHI3_95, probe_radius)
+    own = min(arm, sigma_w) if arm is not None else sigma_w / np.sqrt(2.0)
+    probe = np.sqrt(max(sigma_w**2 - own**2, 0.0))
+    tracker = Tracker(T, own * CHI3_95, 0.0, probe * CHI3_95, probe_radius)
     return World("hypothesis", tuple(effects), seed, tracker, GRID, DATUMS, (100, 15))
 
 
@@ -226,6 +247,10 @@ def suggest(
     weights = np.full(len(comp), 1.0 / len(comp))
     radius = runs[0].points.probe_radius
     sigma_w = float(d.noise.get("white_sigma_mm", d.floor))
+    if len(runs) > 1:  # the first run's: a stack of runs states their mean
+        sigma_w = float(d.internals["noise"].parts[0].sigma)
+    stated = [r.measurement.stated_sigma() for r in runs if r.arm]
+    arm = next((s for s in stated if s is not None), None)
     cache: dict = {}
     out = []
     for e_idx, (key, words, exps) in enumerate(catalogue()):
@@ -239,7 +264,7 @@ def suggest(
                 seed = int(np.random.SeedSequence((2026, e_idx, h_idx, s)).generate_state(1)[0])
                 rng = np.random.default_rng(seed)
                 model_h = _hypothesis_model(d, cand, rng)
-                world = _world(part, cell, model_h, sigma_w, radius, seed % (2**31))
+                world = _world(part, cell, model_h, sigma_w, radius, seed % (2**31), arm)
                 try:
                     new = new_runs(part, cell, world, exps, session=1 + s, setups=kept)
                 except IKError:  # an arm configuration the cell cannot reach

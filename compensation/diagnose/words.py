@@ -140,16 +140,43 @@ def explain(name: str, cls, values: dict) -> str:
             f"with a time constant of {v['tau']:.0f} s"
         )
     if name == "JointZeroOffsets":
-        big = max(v, key=lambda k: abs(v[k]))
+        big = _largest(v)
         return (
             "the residual follows the arm's pose along the path: consistent with joint zero "
             f"offsets (kinematic calibration), largest {big} = {v[big] * 1e3:.3f} mrad"
         )
     if name == "LinkLengthErrors":
-        big = max(v, key=lambda k: abs(v[k]))
+        big = _largest(v)
         return (
             "the residual follows the arm's pose along the path: consistent with link length "
             f"errors (kinematic calibration), largest {big} = {v[big]:.3f} mm"
+        )
+    if name == "ToolFrameError":
+        return (
+            "the residual is a constant error of the tool on the spindle: consistent with the "
+            f"tool frame's calibration off by {v['dl']:.3f} mm along the tool axis, "
+            f"({v['dx']:.3f}, {v['dy']:.3f}) mm across it and {v['ax'] * 1e3:.2f}, "
+            f"{v['ay'] * 1e3:.2f} mrad in direction"
+        )
+    if name == "GravityDeflection":
+        big = _largest(v)
+        return (
+            "the residual follows the arm's own weight through its configuration: consistent "
+            f"with joints yielding under gravity, largest compliance {big} = {v[big]:.3g} "
+            "rad/(N m)"
+        )
+    if name == "JointBacklash":
+        big = _largest(v)
+        return (
+            "the residual jumps where a joint reverses: consistent with lost motion "
+            f"(backlash) at the joints' reversals, largest {big} = {v[big] * 1e3:.3f} mrad"
+        )
+    if name == "TransmissionError":
+        amp = np.hypot([v["a1"], v["a2"]], [v["b1"], v["b2"]])
+        return (
+            "the residual repeats with a joint's angle: consistent with a periodic "
+            f"transmission error, amplitudes {amp[0] * 1e3:.3f} and {amp[1] * 1e3:.3f} mrad "
+            "(first and second harmonic)"
         )
     if name == "JointCompliance":
         return (
@@ -170,6 +197,11 @@ def explain(name: str, cls, values: dict) -> str:
         )
     doc = first_sentence(cls.__doc__) or name
     return f"consistent with {name} ({doc}): " + ", ".join(f"{k} = {fmt(x)}" for k, x in v.items())
+
+
+def _largest(values: dict) -> str:
+    """The name of the parameter of largest magnitude."""
+    return max(values, key=lambda k: abs(values[k]))
 
 
 def first_sentence(doc: str | None) -> str:
@@ -204,6 +236,29 @@ def suggestion(a: str, b: str) -> str:
         return (
             "probe the datum planes again at the end of the cut, or cut again after a pause: "
             "thermal drift moves the tool relative to the part with time, the others do not"
+        )
+    arm = {"JointZeroOffsets", "LinkLengthErrors", "GravityDeflection", "JointBacklash"}
+    if "ToolFrameError" in pair and pair & {"SpindleRunout", "ToolWear"}:
+        return (
+            "cut again with the arm turned about the tool axis: an offset of the tool across "
+            "its axis turns with the arm, a larger effective radius does not"
+        )
+    if "ToolFrameError" in pair and pair & arm:
+        return (
+            "measure the arm with the tracker in other poses: calibration errors, gravity "
+            "and backlash move the still arm, an error of the tool frame is a constant on "
+            "the spindle that the reflector's placement takes up"
+        )
+    if len(pair & arm) == 2 and "JointBacklash" in pair:
+        return (
+            "measure the arm with the tracker in other poses, each approached from both "
+            "sides: backlash follows the direction of approach, the other does not"
+        )
+    if len(pair & arm) == 2 and "GravityDeflection" in pair:
+        return (
+            "measure the arm with the tracker over a wider spread of poses: the deflection "
+            "under the arm's own weight follows the gravity torques, a calibration error "
+            "the joints' geometry"
         )
     forcy = {"JointCompliance", "ToolBending", "CuttingForce"}
     if pair & forcy and len(pair & forcy) == 1:

@@ -118,7 +118,6 @@ class JointBacklash(Effect):
     """
 
     stage = "tool_pose"
-    default_candidate = False  # see Effect.default_candidate
     params = tuple(Param(f"b{i + 1}", "rad", 0.0, (0.0, 0.005)) for i in range(6))
 
     def __init__(

@@ -195,7 +195,6 @@ class GravityDeflection(Effect):
     """
 
     stage = "tool_pose"
-    default_candidate = False  # see Effect.default_candidate
     params = tuple(Param(f"c{i + 1}", "rad/(N m)", 0.0, (0.0, 1e-4)) for i in range(6))
     linear = True
 

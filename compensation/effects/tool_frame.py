@@ -125,7 +125,6 @@ class ToolFrameError(Effect):
     """
 
     stage = "tool_pose"
-    default_candidate = False  # see Effect.default_candidate
     params = (
         Param("dl", "mm", 0.0, (-2.0, 2.0)),
         Param("ax", "rad", 0.0, (-0.01, 0.01)),

@@ -103,7 +103,9 @@ def measure_arm(
     p_world = cell.reflector_in_world(T_act, exp.reflector_mm)
     probe = world.tracker.reflector(p_world, rng)
     labels = tuple(f"P{i + 1:03d}" for i in range(n))
-    poses = PoseSet(labels, q, probe.measured, t0 + t, "tracker", tuple(exp.reflector_mm))
+    u95 = world.tracker.mpe_at(p_world)  # as the tracker's software states it
+    u95 = u95 if np.all(u95 > 0) else None  # a noise-free simulated tracker states nothing
+    poses = PoseSet(labels, q, probe.measured, t0 + t, "tracker", tuple(exp.reflector_mm), u95)
     return ArmRun(poses, probe.true_centre, probe.outlier)
 
 

@@ -1,17 +1,18 @@
 """Benchmark: the diagnosis with measurement plans over a pool of hidden effects.
 
-Run on demand (``python -m tests.benchmarks.plan_pool [--cases 30] [--jobs 2]
+Run on demand (``python -m tests.benchmarks.plan_pool [--cases 60] [--jobs 2]
 [--update-docs]``; the table goes between docs/performance.md's ``bench:plan_pool``
 markers). Cases cycle over the sample parts and both sample cells; each hides one effect of
-the default candidate pool (a thermal drift with tau 2 to 20 s, link lengths, joint
-offsets, a tilt, runout, wear) or, in three of every nine cases, two of them, each at 2
-to 8 times the floor (its signature's RMS at the measured points), in a world of the nominal model's
-effects with path noise and no gross outliers. Per case: one cut diagnosed (the truth
-first, or named beside the first; a verdict naming one effect alone, wrong); when the first
-does not stand alone, the suggested experiment (``--suggest``'s scoring) run in the same
-world and diagnosed with the first cut (the truth first), for a pair up to two, the
-second suggested after the first (both found by the selection); the residual at the
-floor with the truth added.
+the library (a thermal drift with tau 2 to 20 s, link lengths, joint offsets, a tilt,
+runout, wear, the tool frame, gravity, backlash, a transmission error of a joint and
+order drawn from its variants on the program) or, in three of every nine cases, two of
+them, each at 2 to 8 times the floor (its signature's RMS at the measured points; a draw
+that would need more than 80 % of a bound twenty times is scaled down to it), in a world
+of the nominal model's effects with path noise and no gross outliers. Per case: one cut
+diagnosed (the truth first, or named beside the first; a verdict naming one effect alone,
+wrong); when the first does not stand alone, the suggested experiment (``--suggest``'s
+scoring) run in the same world and diagnosed with the first cut (the truth first), for a
+pair up to two, the second suggested after the first (both found by the selection).
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ SINGLES = (
     "SpindleTilt",
     "SpindleRunout",
     "ToolWear",
+    "ToolFrameError",
+    "GravityDeflection",
+    "JointBacklash",
+    "TransmissionError",
 )
 DEXELS = (100, 15)
 
@@ -68,13 +73,19 @@ def _world(part, cell, model, base, hidden, seed):
     return dataclasses.replace(base, effects=tuple(ws), seed=seed)
 
 
-def _draw(rng, name, cmap, floor, k, capped=False):
+def _draw(rng, name, cmap, floor, k, capped=False, ctx=None):
     """An effect of class ``name`` whose signature at the points has RMS k * floor; None
-    when that needs more than 80 % of a bound, unless ``capped`` (then scaled down to it)."""
+    when that needs more than 80 % of a bound, unless ``capped`` (then scaled down to it).
+    A transmission error takes a (joint, order) drawn from its variants on the program
+    (``ctx``, its execution context)."""
     from compensation.effects import EFFECTS
 
     cls = {c.__name__: c for c in EFFECTS}[name]
-    e0 = cls()
+    settings = {}
+    if name == "TransmissionError" and ctx is not None:
+        options = cls.variants(ctx)
+        settings = options[int(rng.integers(len(options)))]
+    e0 = cls(**settings)
     lo, hi = e0.bounds
     d = np.where(lo < 0, rng.uniform(-1, 1, lo.size), rng.uniform(0.3, 1, lo.size)) * hi
     if name == "ThermalDrift":
@@ -92,7 +103,7 @@ def _draw(rng, name, cmap, floor, k, capped=False):
         return None
     if over > 1:  # the last try: as large as 80 % of the bounds allow (a smaller k)
         th[scale] /= over
-    return cls(**dict(zip(cls().names, th, strict=True)))
+    return cls(**settings, **dict(zip(cls().names, th, strict=True)))
 
 
 def cases(n: int, seed: int = 2026) -> list[tuple]:
@@ -113,7 +124,7 @@ SEEDS = 2  # simulations per hypothesis and experiment in the suggestion (--seed
 
 
 def run_case(case) -> dict:
-    from compensation.diagnose import RunPoints, diagnose, select_effects
+    from compensation.diagnose import Z_CRIT, RunPoints, diagnose, select_effects
     from compensation.diagnose.suggest import new_runs, separated, suggest
     from compensation.sim import simulate
 
@@ -132,10 +143,11 @@ def run_case(case) -> dict:
         check_top=False,
     )
     cmap, floor = ref.internals["contact_map"], ref.floor
+    ctx = ref.internals["prediction"].execution.context
     hidden = []
     for name in names:
         for attempt in range(20):
-            e = _draw(rng, name, cmap, floor, rng.uniform(2, 8), capped=attempt == 19)
+            e = _draw(rng, name, cmap, floor, rng.uniform(2, 8), attempt == 19, ctx)
             if e is not None:
                 hidden.append(e)
                 break
@@ -147,14 +159,25 @@ def run_case(case) -> dict:
     beside = {n for p in d.confusable if top in p["pair"] for n in p["pair"]}
     # One effect: it is first or named beside the first; a pair: one of them is.
     named = bool(top) and bool(truth & ({top} | beside))
-    alone_wrong = bool(top) and not beside and top not in truth
+    # A verdict naming one effect alone ("missing effect: X" or "partly explained by X",
+    # nothing beside it) that is not the truth; "not explained" names none.
+    said = d.proposed
+    said_beside = {n for p in d.confusable if said in p["pair"] for n in p["pair"]} - {said}
+    alone_wrong = said is not None and not said_beside and said not in truth
     row = {
         "part": part_name,
         "cell": cell_file.removesuffix(".toml"),
         "hidden": list(names),
         "top": top,
         "p_top": d.candidates[0].probability if d.candidates else None,
+        "proposed": said,
+        "verdict": d.verdict.split(":", 1)[0],
         "hidden_values": {type(h).__name__: h.theta.round(6).tolist() for h in hidden},
+        "hidden_settings": {
+            type(h).__name__: {"joint": h.joint, "order": h.order}
+            for h in hidden
+            if hasattr(h, "order")
+        },
         "first": top in truth,
         "named": named,
         "alone_wrong": alone_wrong,
@@ -177,6 +200,9 @@ def run_case(case) -> dict:
     if len(truth) == 1:
         row["first_after"] = bool(dj.candidates) and dj.candidates[0].name in truth
         row["found_after"] = row["first_after"]
+        # At the floor with the truth added: no spatial pattern, no datum-frame offset left.
+        c = next((c for c in dj.candidates if c.name in truth), None)
+        row["at_floor_after"] = c is not None and max(c.z_after, c.offset_z_after) < Z_CRIT
     else:
         if len(runs) > 1:
             sel = select_effects(part, cell, runs, model, dexels=DEXELS)
@@ -193,7 +219,7 @@ def run_case(case) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", type=int, default=30)
+    ap.add_argument("--cases", type=int, default=60)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--seeds", type=int, default=SEEDS)
     ap.add_argument("--update-docs", action="store_true")
@@ -221,6 +247,9 @@ def main() -> None:
         f"{frac(singles, 'alone_wrong')} | {frac(singles, 'first_after')} |",
         f"| two hidden effects | - | {frac(pairs, 'named')} | {frac(pairs, 'alone_wrong')} | "
         f"{frac(pairs, 'found_after')} |",
+        "",
+        f"At the floor afterwards (the truth added; a pair: the selection's last step): "
+        f"{frac(singles, 'at_floor_after')} single, {frac(pairs, 'at_floor_after')} pairs.",
         "",
         f"Measured on {os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}: {len(rows)} cases "
         f"in {wall / 60:.1f} min with {args.jobs} processes, {args.seeds} simulations a "
