@@ -337,6 +337,10 @@ def diagnosis_runs(part, cell, m: Measurement, progress=None):
                 raise InputFileError(
                     m.file(run), "q", f"{poses.q.shape[1]} joints, but the cell's robot has {nq}"
                 )
+            if len(poses.q) < 4:  # the tracker's and the reflector's placements take 9
+                raise InputFileError(
+                    m.file(run), "", f"{len(poses.q)} poses: an arm run needs at least 4"
+                )
             out.append(RunPoints(poses, cell, None, h, run.label, t0=run.start_s))
             continue
         points = load_points(m.file(run), datums=[d.name for d in part.datums])

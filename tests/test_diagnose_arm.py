@@ -135,7 +135,7 @@ def test_the_registration_finds_the_tracker_and_lists_gross_outliers(quiet_world
     said = (1.0, 78.0, -151.0)  # the file's reflector, 2.4 mm off the true (0, 80, -150)
     poses = dataclasses.replace(res.poses, xyz=xyz, reflector=said)
     am = register_arm(cell, part.tool, poses, HOT, 0.0)
-    assert [r["label"] for r in am.rejected] == ["P005", "P018"]
+    assert am.converged and [r["label"] for r in am.rejected] == ["P005", "P018"]
     assert [round(r["error_mm"], 2) for r in am.rejected] == [2.0, 1.08]
     assert np.allclose(am.reflector, ARM.reflector_mm, atol=1e-6)
     T_true = quiet_world.tracker.T_world_tracker  # the tracker's pose in the world
@@ -181,7 +181,8 @@ def test_the_arm_beside_the_cut_tells_link_lengths_from_joint_offsets(link_runs)
     # The cut first whatever the order given; the arm's own figures.
     assert [r["label"] for r in both.runs] == ["cut", "arm"]
     arm = both.runs[1]
-    assert arm["kind"] == "arm" and arm["points"] == 3 * 30 - 9 - 3 * len(
+    assert arm["kind"] == "arm" and arm["registered"]
+    assert arm["points"] == 3 * 30 - 9 - 3 * len(
         [r for r in both.rejected if r.get("run") == "arm"]
     )
     assert arm["misfit_z"] > 2.33  # the nominal model misses the arm's error
@@ -199,3 +200,40 @@ def test_a_measurement_of_the_arm_alone_is_refused(link_runs):
     part, cell, _, model, _ = setup()
     with pytest.raises(ValueError, match="at least one cut"):
         diagnose(part, cell, [link_runs[1]], model, dexels=DEXELS)
+
+
+@pytest.mark.slow
+def test_diagnose_takes_a_manifests_arm_run_and_refuses_a_short_one(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from compensation.cli import main
+    from tests.conftest import CELL, ROOT
+
+    part = ROOT / "samples" / "xiong2020-blade" / "part.toml"
+    world = ROOT / "samples" / "worlds" / "one-hidden.toml"
+    plan = ROOT / "samples" / "plans" / "three-runs.toml"
+    sim = ["simulate", str(part), "--cell", str(CELL), "--world", str(world), "--plan"]
+    res = CliRunner().invoke(main, [*sim, str(plan), "-o", str(tmp_path / "m")])
+    assert res.exit_code == 0, res.output
+    manifest = tmp_path / "m" / "xiong2020-blade" / "measurement.toml"
+    args = ["diagnose", str(manifest), "--part", str(part), "--cell", str(CELL), "--model"]
+    args += [str(ROOT / "samples" / "models" / "nominal.toml"), "--dexels", "100x15", "-o"]
+    res = CliRunner().invoke(main, [*args, str(tmp_path / "d")])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "d" / "diagnosis.json").read_text())
+    runs = {r["label"]: r for r in summary["runs"]}
+    assert list(runs) == ["cut1", "cut2", "arm"] and runs["arm"]["kind"] == "arm"
+    assert runs["arm"]["registered"] and runs["arm"]["points"] == 3 * 12 - 9
+    assert "coordinates of the arm" in (tmp_path / "d" / "diagnosis.txt").read_text()
+    rows = (tmp_path / "d" / "diagnosis_points.csv").read_text().splitlines()[1:]
+    assert {r.split(",", 1)[0] for r in rows} == {"cut1", "cut2"}  # no arm rows there
+    assert len(rows) == runs["cut1"]["points"] + runs["cut2"]["points"]
+    # An arm run of three poses: refused naming its file, nothing written.
+    poses = manifest.parent / "arm" / "poses.csv"
+    poses.write_text("\n".join(poses.read_text().splitlines()[:8]) + "\n")
+    res = CliRunner().invoke(main, [*args, str(tmp_path / "e")])
+    assert res.exit_code == 2 and "poses.csv: 3 poses: an arm run needs at least 4" in res.output
+    written = [p for p in (tmp_path / "e").rglob("*") if not p.name.startswith(".robomill")]
+    assert not written and "Traceback" not in res.output  # the folder's bookkeeping alone

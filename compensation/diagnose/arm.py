@@ -1,13 +1,16 @@
 """Tracker measurements of the arm (a reflector at N poses, ``poses.csv``) as runs of the
-diagnosis: registered into the cell, observed as 3 N scalar errors with their own nuisance
-and noise, predicted and linearised like a cut (:class:`ArmMap` beside
+diagnosis: registered into the cell, observed as the 3 N - 9 rows of its coordinates that
+no placement of tracker and reflector explains, with a noise of their own, predicted and
+linearised like a cut (:class:`ArmMap` beside
 :class:`~compensation.diagnose.contact.ContactMap`).
 
 What the arm's measurement sees: only the effects that move the tool of the still arm, the
 spindle off (:attr:`Effect.moves_still_arm`; the simulated tracker measurement applies the
-same set): kinematic errors, a thermal drift, a tilted spindle, gravity. Cutting forces, a
-worn or running-out cutter and the tool's bending give nothing there, which is what
-separates them from the arm's own errors. Units mm, s, rad; world frame of the cell.
+same set): kinematic errors, a thermal drift, gravity, backlash. Cutting forces, a worn or
+running-out cutter and the tool's bending give nothing there, which is what separates them
+from the arm's own errors; a tilted spindle or a tool-frame error moves the reflector on
+the spindle by a constant, which its unknown offset takes up. Units mm, s, rad; world
+frame of the cell.
 """
 
 from __future__ import annotations
@@ -52,8 +55,8 @@ class ArmMeasurement:
     kept points and ``nominal`` (k, 3) their nominal positions (world, mm), ``ctx`` the
     still arm's execution context at the kept poses (times in the run's own time),
     ``basis`` (3 k, 3 k - 9) the run's rows (:meth:`rows`), ``reflector`` (3,) mm the
-    reflector's offset as registered and ``rejected`` the gross outliers ({"label",
-    "error_mm"})."""
+    reflector's offset as registered, ``rejected`` the gross outliers ({"label",
+    "error_mm"}) and ``converged`` whether the registration's Gauss-Newton converged."""
 
     points: object
     keep: np.ndarray
@@ -64,6 +67,7 @@ class ArmMeasurement:
     basis: np.ndarray
     reflector: np.ndarray
     rejected: tuple[dict, ...] = ()
+    converged: bool = True
     arm = True  # what tells a run's measurement from a cut's
 
     def stated_sigma(self) -> float | None:
@@ -111,7 +115,7 @@ def register_arm(cell, tool, poses, history=None, t0: float = 0.0) -> ArmMeasure
         if np.array_equal(new, keep):
             break
         keep = new
-    T, r = _placements(xyz[keep], A[keep], b0[keep], r)
+    T, r, converged = _placements(xyz[keep], A[keep], b0[keep], r, report=True)
     p_nom = np.einsum("kij,j->ki", A, r) + b0
     dist = np.linalg.norm(se3.apply(T, xyz) - p_nom, axis=1)
     t = np.nan_to_num(np.asarray(poses.t, float) - t0, nan=0.0)
@@ -121,15 +125,16 @@ def register_arm(cell, tool, poses, history=None, t0: float = 0.0) -> ArmMeasure
     )
     basis = _nuisance_basis(p_nom[keep], A[keep])
     return ArmMeasurement(
-        poses, keep, T, se3.apply(T, xyz[keep]), p_nom[keep], ctx, basis, r, rejected
+        poses, keep, T, se3.apply(T, xyz[keep]), p_nom[keep], ctx, basis, r, rejected, converged
     )
 
 
-def _placements(xyz, A, b, r, iterations: int = 20):
-    """(T_world_tracker (4, 4), reflector r (3,) mm): the tracker's placement and the
-    reflector's offset that best map the points xyz (k, 3) onto their positions A r + b
-    (A (k, 3, 3), b (k, 3)): a rigid fit from ``r``, then Gauss-Newton on all nine
-    (a left twist of the placement and r)."""
+def _placements(xyz, A, b, r, iterations: int = 20, report: bool = False):
+    """(T_world_tracker (4, 4), reflector r (3,) mm[, converged]): the tracker's placement
+    and the reflector's offset that best map the points xyz (k, 3) onto their positions
+    A r + b (A (k, 3, 3), b (k, 3)): a rigid fit from ``r``, then Gauss-Newton on all nine
+    (a left twist of the placement and r) until a step is below 1e-7 mm and 1e-10 rad."""
+    converged = False
     T = rigid_fit(xyz, np.einsum("kij,j->ki", A, r) + b)
     for _ in range(iterations):
         p = se3.apply(T, xyz)
@@ -141,9 +146,10 @@ def _placements(xyz, A, b, r, iterations: int = 20):
         step = np.linalg.lstsq(J.reshape(-1, 9), -f, rcond=None)[0]
         T = se3.exp_se3_many(step[None, :6])[0] @ T
         r = r + step[6:]
-        if np.abs(step[:3]).max() < 1e-10 and np.abs(step[6:]).max() < 1e-10:
+        if np.abs(step[[0, 1, 2, 6, 7, 8]]).max() < 1e-7 and np.abs(step[3:6]).max() < 1e-10:
+            converged = True
             break
-    return T, r
+    return (T, r, converged) if report else (T, r)
 
 
 def _nuisance_basis(p_nom: np.ndarray, A: np.ndarray) -> np.ndarray:

@@ -44,6 +44,7 @@ def diagnosis_text(d: Diagnosis, refit: Refit | None = None) -> str:
                     f"    {r['label']:<14}{r['points']:5d} coordinates of the arm, RMS "
                     f"{r['rms_mm'] * um:6.1f} um, noise {r['floor_mm'] * um:5.1f} um, lack of "
                     f"fit {r['misfit_z']:5.2f} standard errors"
+                    + ("" if r.get("registered", True) else " (its registration did not converge)")
                 )
                 continue
             lines.append(

@@ -250,5 +250,6 @@ def run_figures(setups, resid, parts) -> tuple[dict, ...]:
         if su.arm:
             row["kind"] = "arm"
             row["misfit_z"] = float(nz.misfit_z(r))
+            row["registered"] = bool(su.obs.m.converged)
         out.append(row)
     return tuple(out)
