@@ -102,7 +102,7 @@ def run_joint() -> dict:
     """Three runs of a plan diagnosed jointly, and the suggestion for one cut of a drift."""
     from cam.part import load_part
     from compensation.diagnose import RunPoints, diagnose
-    from compensation.diagnose.suggest import suggest
+    from compensation.diagnose.suggest import catalogue, competing, suggest
     from compensation.effects import SpindleRunout, ThermalDrift
     from compensation.experiments import Experiment, Plan, configured, histories
     from compensation.model import load_model
@@ -142,6 +142,8 @@ def run_joint() -> dict:
     ranked = suggest(part, cell, sim.points, d1)
     t_suggest = time.perf_counter() - t0
     return {
+        "experiments": len(catalogue()),
+        "hypotheses": len(competing(d1)),
         "joint_points": int(d.residual.size),
         "joint_s": round(t_joint, 2),
         "joint_top": d.candidates[0].name if d.candidates else None,
@@ -184,8 +186,9 @@ def main() -> None:
         "cut after a warm-up, a cut with the arm turned 30 degrees |"
     )
     lines.append(
-        f"| suggestion (175) | {j['suggest_s']:.1f} | 60 | | | {j['suggested']} | 6 experiments "
-        "x 3 hypotheses x 2 simulations, 100 x 15 dexels |"
+        f"| suggestion (175) | {j['suggest_s']:.1f} | 60 | | | {j['suggested']} | "
+        f"{j['experiments']} experiments x {j['hypotheses']} hypotheses x 2 simulations, "
+        "100 x 15 dexels |"
     )
     lines.append("")
     lines.append(
