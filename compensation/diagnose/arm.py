@@ -256,10 +256,6 @@ class ArmMap:
     basis: np.ndarray
 
     @property
-    def samples(self) -> np.ndarray:
-        return np.arange(self.ctx.n)
-
-    @property
     def size(self) -> int:
         """The run's rows."""
         return self.basis.shape[1]

@@ -230,20 +230,19 @@ class ModelFit:
 
 @dataclass(frozen=True, eq=False)
 class Comparison:
-    """The model's residual (n,) mm and prediction against the measurement, the Moran
-    weights, the residual's Moran Z and datum-frame offset z, whether it is systematic,
-    its sum of squares (mm^2) and BIC, and the model's fitted "fit" parameters."""
+    """The model's residual (n,) mm and prediction against the measurement, the residual's
+    Moran Z and datum-frame offset z, whether it is systematic, its sum of squares (mm^2)
+    and BIC, the model's fitted "fit" parameters and the spatial test
+    (:func:`spatial_test`) the candidates are tested with."""
 
     residual: np.ndarray
     predicted: np.ndarray
-    weights: object
     moran_z: float
     offset_z: float
     systematic: bool
     rss: float
     bic: float
     fitted: dict
-    frame: np.ndarray | None = None  # (n, f) the directions the spatial test projects out
     spatial: object = None  # (resid, X) -> Moran Z: the spatial test (spatial_test)
 
 
@@ -410,27 +409,23 @@ def profile_interval(fit: ModelFit, j: int, noise: NoiseModel, m: int = 1):
 
 
 def spatial_test(obs: Observation, noise, setups=None):
-    """(test, weights, frame) of the spatial test of a residual: ``test(resid (n,), X (n,
-    q))`` its Moran Z with the constant, the frame rows and X projected out; with several
-    runs the weights are each cut's over its own points (block diagonal) and a constant per
-    run is projected out with its frame. An arm run's rows are poses, not a surface: the
-    test leaves them out (their own is the lack of fit, :meth:`ArmNoise.misfit_z`)."""
+    """The spatial test of a residual, ``test(resid (n,), X (n, q))``: its Moran Z with the
+    constant, the frame rows and X projected out; with several runs the weights are each
+    cut's over its own points (block diagonal) and a constant per run is projected out with
+    its frame. An arm run's rows are poses, not a surface: the test leaves them out (their
+    own is the lack of fit, :meth:`ArmNoise.misfit_z`)."""
     if setups is None or len(setups) == 1:
         weights = inverse_distance_weights(obs.x_s)  # over the foot points (Measurement.feet)
-        frame = obs.frame_rows
-        return (lambda r, X: moran_z(r, weights, X, frame, noise)), weights, frame
+        return lambda r, X: moran_z(r, weights, X, obs.frame_rows, noise)
     cuts = [k for k, su in enumerate(setups) if not su.arm]
     sls = run_slices(setups)
     rows = np.concatenate([np.arange(sls[k].start, sls[k].stop) for k in cuts])
     weights = block_weights([inverse_distance_weights(setups[k].obs.x_s) for k in cuts])
     ones = block_diag([np.ones((setups[k].obs.y.size, 1)) for k in cuts])
     frame = np.hstack([ones[:, 1:], obs.frame_rows[rows]])  # moran_z adds the first constant
-    frame = frame[:, np.any(frame != 0, axis=0)]  # the arm runs' nuisance columns
     parts = [noise.parts[k] for k in cuts]
     cut_noise = parts[0] if len(parts) == 1 else StackedNoise(tuple(parts))
-    if len(cuts) == len(setups):
-        return (lambda r, X: moran_z(r, weights, X, frame, noise)), weights, frame
-    return (lambda r, X: moran_z(r[rows], weights, X[rows], frame, cut_noise)), weights, frame
+    return lambda r, X: moran_z(r[rows], weights, X[rows], frame, cut_noise)
 
 
 def compare(obs: Observation, fit: ModelFit, noise: NoiseModel, setups=None) -> Comparison:
@@ -442,7 +437,7 @@ def compare(obs: Observation, fit: ModelFit, noise: NoiseModel, setups=None) -> 
     a constant per run is projected out with its frame, and the frames' chi-squares add."""
     resid = fit.base.residual_
     n, q = resid.size, fit.Xf.shape[1]
-    spatial, weights, frame = spatial_test(obs, noise, setups)
+    spatial = spatial_test(obs, noise, setups)
     z0 = spatial(resid, fit.Xf)
     arm_z = 0.0
     if setups is not None and len(setups) > 1:
@@ -461,11 +456,9 @@ def compare(obs: Observation, fit: ModelFit, noise: NoiseModel, setups=None) -> 
             sd = math.sqrt(max(fit.base.cov_[j, j], 0))
             fitted[nm] = interval(val, sd, n - q, *p.bounds, m_i)
     return Comparison(
-        frame=frame,
         spatial=spatial,
         residual=resid,
         predicted=obs.y - resid,
-        weights=weights,
         moran_z=z0,
         offset_z=off0,
         systematic=bool(z0 >= Z_CRIT or off0 >= Z_CRIT or arm_z >= Z_CRIT),
