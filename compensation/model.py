@@ -109,13 +109,14 @@ class Model:
             f"unknown effect {name!r}; known: {', '.join(c.__name__ for c in self.registry)}"
         )
 
-    def with_effect(self, name: str, **values: float | str) -> Model:
-        """The model plus effect ``name`` with every parameter "fit" (or ``values``)."""
+    def with_effect(self, name: str, settings: dict | None = None, **values: float | str) -> Model:
+        """The model plus effect ``name`` with every parameter "fit" (or ``values``) and
+        constructor ``settings`` (e.g. a transmission error's joint and order)."""
         cls = self.effect_class(name)
         if name in self.effects:
             raise ValueError(f"the model already has {name}")
         vals = {p.name: values.get(p.name, FIT) for p in cls.params}
-        entry = ModelEffect(name, tuple(vals.items()))
+        entry = ModelEffect(name, tuple(vals.items()), tuple((settings or {}).items()))
         return replace(self, entries=(*self.entries, entry), name=f"{self.name}+{name}")
 
     def without_effect(self, name: str) -> Model:

@@ -305,6 +305,32 @@ def test_an_unmodelled_periodic_error_leaves_the_floor_where_it_was(order):
     assert floors[1] == pytest.approx(floors[0], rel=0.10), floors
 
 
+def test_a_transmission_error_is_found_with_its_joint_and_order_and_added():
+    """A transmission error of joint 1 at order 450 (7.7 mm along the blade's cut, between
+    the grid's 400 and 512; joint 4 at order 108 fits the grid nearly as well) is ranked
+    first with its joint, an order within half a period over the cut of the truth (what
+    the cut can tell) and its amplitude; added by name, it takes its settings from the
+    ranking and the residual to the floor."""
+    from compensation.effects.transmission import _travel
+
+    part, cell, program, model, _ = setup()
+    hidden = TransmissionError(joint=1, order=450, a1=6e-5, b1=-3.6e-5)
+    sim, d = run("xiong2020-blade", model, [hidden], seed=2)
+    top = d.candidates[0]
+    assert top.name == "TransmissionError" and top.probability >= 0.9
+    assert top.settings["joint"] == 1, top.settings
+    span = _travel(d.internals["prediction"].execution.context)[1][0]
+    assert abs(top.settings["order"] - 450) * span < np.pi, (top.settings, span)
+    amp = np.hypot(top.params["a1"][0], top.params["b1"][0])
+    assert amp == pytest.approx(np.hypot(6e-5, 3.6e-5), rel=0.15)
+    assert "joint 1, order" in top.explanation
+    res = add_and_refit(
+        part, cell, sim.points, model, ["TransmissionError"], program=program, dexels=DEXELS
+    )
+    assert dict(res.steps[-1].model.entries[-1].settings) == top.settings
+    assert not res.steps[-1].systematic, res.steps[-1].verdict
+
+
 def test_floor_is_what_a_correct_model_leaves():
     """Over parts (seeds), the mean square residual of the correct model against the
     reported floor (point noise and the datum frame's error), to 30 %."""
@@ -785,6 +811,62 @@ def test_selection_finds_two_hidden_effects_and_adds_nothing_to_a_control():
     assert control.added == () and not control.steps[0].systematic
 
 
+def test_the_selection_adds_by_evidence_what_no_verdict_names():
+    """What the selection adds after a diagnosis: nothing at the floor; the verdict's
+    missing effect; with none named, the first candidate only when it lowers the BIC
+    with a posterior of at least SELECT_EVIDENCE."""
+    from types import SimpleNamespace as NS
+
+    from compensation.diagnose import SELECT_EVIDENCE, proposal
+
+    def d(systematic, proposed, *cands):
+        ranked = tuple(NS(name=n, delta_bic=b, probability=p) for n, b, p in cands)
+        return NS(systematic=systematic, proposed=proposed, candidates=ranked)
+
+    top = ("GravityDeflection", -250.0, 1.0)
+    assert proposal(d(False, None, top)) is None  # at the floor
+    assert proposal(d(True, "JointBacklash", top)) == "JointBacklash"
+    assert proposal(d(True, None, top, ("JointBacklash", -75.0, 0.0))) == "GravityDeflection"
+    assert proposal(d(True, None, ("ToolWear", -30.0, SELECT_EVIDENCE - 0.01))) is None
+    assert proposal(d(True, None, ("ToolWear", 1.0, 0.95))) is None  # raises the BIC
+    assert proposal(d(True, None)) is None
+
+
+def test_a_first_below_the_alone_bar_is_named_with_its_rivals():
+    """A first candidate of posterior 0.44 is never named alone: its rivals by evidence
+    stand beside it until the set holds 0.9 of the posterior (those named beside it
+    already count), in the data and in the verdict's words; from 0.7 up, none."""
+    from types import SimpleNamespace as NS
+
+    from compensation.diagnose.evidence import ALONE_P, _beside, probable_pairs
+
+    def ranked(*ps):
+        names = [
+            "SpindleRunout",
+            "GravityDeflection",
+            "ToolWear",
+            "SpindleTilt",
+            "LinkLengthErrors",
+        ]
+        return [
+            NS(name=n, probability=p, bic=10.0 * i)
+            for i, (n, p) in enumerate(zip(names, ps, strict=False))
+        ]
+
+    r = ranked(0.44, 0.3, 0.2, 0.05, 0.01)
+    pairs = probable_pairs(r, [])
+    assert [p["pair"][1] for p in pairs] == ["GravityDeflection", "ToolWear"]
+    assert all(p["kind"] == "probable" and p["pair"][0] == "SpindleRunout" for p in pairs)
+    assert pairs[1]["delta_bic"] == 20.0 and pairs[1]["probabilities"] == (0.44, 0.2)
+    words = _beside(r[0], pairs)
+    assert "not separated by the evidence from GravityDeflection, ToolWear" in words
+    # Already named beside it (confusable): counted, not named twice.
+    named = [{"pair": ("SpindleRunout", "GravityDeflection"), "kind": "correlated"}]
+    assert [p["pair"][1] for p in probable_pairs(r, named)] == ["ToolWear"]
+    assert probable_pairs(ranked(ALONE_P, 0.2, 0.1), []) == []
+    assert probable_pairs([], []) == []
+
+
 def test_selection_drops_an_effect_the_data_no_longer_need(monkeypatch):
     """The backward check, on a stand-in diagnosis whose outcome is set per model: A is
     proposed first, then B; with B in, the model without A has the lower BIC, so A goes;
@@ -810,8 +892,12 @@ def test_selection_drops_an_effect_the_data_no_longer_need(monkeypatch):
         rms: float = 0.0
         moran_z: float = 0.0
         offset_z: float = 0.0
+        candidates: tuple = ()
 
         def start_for(self, name):
+            return {}
+
+        def settings_for(self, name):
             return {}
 
     def fake(part, cell, points, model, **kw):

@@ -203,6 +203,41 @@ def test_a_measurement_of_the_arm_alone_is_refused(link_runs):
 
 
 @pytest.mark.slow
+def test_at_the_floor_the_suggestion_looks_behind_the_model():
+    """Joint offsets of 0.035 to 0.056 mrad hidden on the blade leave its cut at the floor
+    (the datum frame takes most of them up). The suggestion then weighs "nothing more"
+    against each candidate the cut cannot exclude: the arm at 30 poses shows the joint
+    offsets and cannot show runout or wear (they do not move the still arm), and raises
+    no false alarm; it ranks first (measured: 0.5 against 0.38 for the same cut again).
+    Run in the same world, the selection over cut and arm adds the joint offsets and
+    reaches the floor."""
+    from compensation.diagnose import select_effects
+    from compensation.diagnose.suggest import NOTHING, catalogue, new_runs, suggest
+    from compensation.sim import simulate
+
+    part, cell, program, model, _ = setup()
+    hidden = [JointZeroOffsets(d2=3.5e-5, d3=-3.5e-5, d5=5.6e-5)]
+    world = dataclasses.replace(world_with("xiong2020-blade", model, hidden), seed=5)
+    sim = simulate(part, cell, world, program, seed=3)
+    runs = [RunPoints(sim.points, cell, program, None, "cut")]
+    d = diagnose(part, cell, runs, model, dexels=DEXELS, cache={})
+    assert not d.systematic, d.verdict
+    names = ["JointZeroOffsets", "SpindleRunout", "ToolWear"]
+    keys = ["again", "arm-poses"]
+    ranked = suggest(part, cell, runs, d, dexels=DEXELS, keys=keys, candidates=names)
+    best = ranked[0]
+    assert set(best.by_hypothesis) == {NOTHING, *names}
+    assert best.key == "arm-poses", [(s.key, s.p_right) for s in ranked]
+    hits = best.by_hypothesis
+    assert hits[NOTHING] == 1.0 and hits["JointZeroOffsets"] == 1.0
+    assert hits["SpindleRunout"] == 0.0 and hits["ToolWear"] == 0.0
+    exps = dict((k, e) for k, _, e in catalogue())["arm-poses"]
+    runs += new_runs(part, cell, world, exps, session=1)
+    sel = select_effects(part, cell, runs, model, dexels=DEXELS)
+    assert sel.added == ("JointZeroOffsets",) and not sel.steps[-1].systematic
+
+
+@pytest.mark.slow
 def test_diagnose_takes_a_manifests_arm_run_and_refuses_a_short_one(tmp_path):
     import json
 

@@ -183,6 +183,34 @@ def test_variants_bracket_the_order_of_an_8_mm_wavelength(blade):
         assert below <= hidden <= above and above / below < 1.4, (j, hidden, orders)
 
 
+def test_the_finer_scan_narrows_about_each_joints_best(kr210):
+    """variants_near: about the best order of each of the three best joints, the orders
+    between its nearest tried neighbours not tried yet (whole orders once few enough),
+    so that rounds of it reach every whole order near the best."""
+    grid = TransmissionError.variants(kr210)
+    j = grid[0]["joint"]
+    orders = [v["order"] for v in grid if v["joint"] == j]
+    n = orders[len(orders) // 2]
+    ranked = [{"joint": j, "order": n}] + [v for v in grid if v != {"joint": j, "order": n}]
+    near = TransmissionError.variants_near(kr210, ranked, most=1000)
+    mine = sorted(v["order"] for v in near if v["joint"] == j)
+    k = orders.index(n)
+    assert mine == [o for o in range(orders[k - 1] + 1, orders[k + 1]) if o != n]
+    assert len({v["joint"] for v in near}) == min(3, len({v["joint"] for v in grid}))
+    assert not any(v in grid for v in near)  # nothing twice
+    # Rounds of it reach the whole orders about a true one between two grid points.
+    true, tried = (orders[k] + orders[k + 1]) // 2 + 1, list(grid)
+    for _ in range(6):
+        # The ranking a fit would give: the nearer an order of joint j, the better.
+        tried.sort(key=lambda v: (v["joint"] != j, abs(v["order"] - true)))
+        new = TransmissionError.variants_near(kr210, tried, joints=1)
+        if not new:
+            break
+        tried += new
+    assert {"joint": j, "order": true} in tried
+    assert len(tried) - len(grid) <= 4 * 24  # narrowing, not a sweep
+
+
 def test_variants_keep_four_samples_a_period(kr210):
     """On a program sampled every 0.05 s (0.5 mm) the 2 mm end would be 4 samples a period
     on average but fewer where a joint turns fastest: the grid stops before that."""

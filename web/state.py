@@ -480,7 +480,11 @@ class Workspace:
             before = self.diagnosis
             start_for = getattr(before, "start_for", None)
             start = start_for(name) if start_for is not None else None
-            self.model = self.model.with_effect(name)
+            # A variant's settings (a transmission error's joint and order), when it has any.
+            settings_for = getattr(before, "settings_for", None)
+            settings = settings_for(name) if settings_for is not None else None
+            extra = {"settings": settings} if settings else {}
+            self.model = self.model.with_effect(name, **extra)
             self._diagnose(restart=False, change=f"+ {name}", start=start)
             return True
         return False

@@ -142,7 +142,7 @@ def diagnose(
         click.echo("after the added effect(s):")
         print_diagnosis(last)
     if suggest:
-        files += _suggestions(part, cell, points, last, out_dir, grid)
+        files += _suggestions(part, cell, points, last, out_dir, grid, cand)
     elif last.candidates:
         from compensation.diagnose.suggest import competing, separated
 
@@ -156,13 +156,15 @@ def diagnose(
         click.echo(f"  wrote           {shown(f)}")
 
 
-def _suggestions(part, cell, points, d, out_dir, dexels) -> list[Path]:
-    """Score the next experiments for diagnosis ``d``, print them and write
-    suggestions.json and the best as suggested_plan.toml (none when separated)."""
+def _suggestions(part, cell, points, d, out_dir, dexels, candidates) -> list[Path]:
+    """Score the next experiments for diagnosis ``d`` (the competing candidates, or at
+    the floor what could hide behind the model), print them and write suggestions.json
+    and the best as suggested_plan.toml (none when the first candidate stands alone)."""
     import json
 
     from cam import atomic
     from compensation.diagnose.suggest import (
+        NOTHING,
         catalogue,
         competing,
         separated,
@@ -170,11 +172,15 @@ def _suggestions(part, cell, points, d, out_dir, dexels) -> list[Path]:
         suggested_plan,
     )
 
-    if separated(d):
-        click.echo("the first candidate stands alone: no further experiment needed")
+    if d.systematic and separated(d):
+        click.echo(
+            f"the first candidate stands alone: add it (--select, or --add {d.candidates[0].name}) "
+            "and --suggest again to look for an effect hidden behind it"
+            if d.candidates
+            else "nothing is proposed: no experiment to suggest"
+        )
         return []
-    names = ", ".join(c.name for c in competing(d))
-    with click.progressbar(length=len(catalogue()), label="scoring experiments") as bar:
+    with click.progressbar(length=1 + len(catalogue()), label="scoring experiments") as bar:
         seen = set()
 
         def progress(msg):
@@ -183,8 +189,15 @@ def _suggestions(part, cell, points, d, out_dir, dexels) -> list[Path]:
                 seen.add(key)
                 bar.update(1)
 
-        ranked = suggest(part, cell, points, d, dexels=dexels, progress=progress)
-    click.echo(f"next experiment (not separated: {names}):")
+        ranked = suggest(
+            part, cell, points, d, dexels=dexels, candidates=candidates, progress=progress
+        )
+    hyps = list(ranked[0].by_hypothesis) if ranked else [c.name for c in competing(d)]
+    others = ", ".join(h for h in hyps if h != NOTHING)
+    if NOTHING in hyps:
+        click.echo(f"next experiment (at the floor; could hide behind the model: {others}):")
+    else:
+        click.echo(f"next experiment (not separated: {others}):")
     click.echo("  experiment     P(right first)  blanks  probing min  per cost")
     for sg in ranked:
         click.echo(
@@ -192,10 +205,10 @@ def _suggestions(part, cell, points, d, out_dir, dexels) -> list[Path]:
             f"{sg.score:8.2f}  {sg.words}"
         )
     out = Path(out_dir)
-    record = {"competing": [c.name for c in competing(d)], "ranked": [s.as_dict() for s in ranked]}
+    record = {"hypotheses": hyps, "ranked": [s.as_dict() for s in ranked]}
     files = [atomic.write_text(out / "suggestions.json", json.dumps(record, indent=2) + "\n")]
     if ranked:
-        files.append(atomic.write_text(out / "suggested_plan.toml", suggested_plan(ranked[0], d)))
+        files.append(atomic.write_text(out / "suggested_plan.toml", suggested_plan(ranked[0])))
     return files
 
 
@@ -273,7 +286,7 @@ def demo_diagnosis(part, cell_file, world_file, out_dir: Path, steps: int = 2) -
     while ds[-1].proposed and len(added) < steps:
         added.append(ds[-1].proposed)
         start = ds[-1].start_for(added[-1])
-        model = model.with_effect(added[-1])
+        model = model.with_effect(added[-1], settings=ds[-1].settings_for(added[-1]))
         ds.append(run(part, cell, sim.points, model, start=start, **kw))
     res = Refit(tuple(ds), tuple(added))
     if added:

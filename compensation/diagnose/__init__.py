@@ -77,7 +77,14 @@ from compensation.diagnose.noise import (
 )
 from compensation.diagnose.outliers import clustered_rejections, rejected_points
 from compensation.diagnose.profile import PROFILE_POINTS, is_scale, scale_profile
-from compensation.diagnose.refit import SELECT_STEPS, Refit, add_and_refit, select_effects
+from compensation.diagnose.refit import (
+    SELECT_EVIDENCE,
+    SELECT_STEPS,
+    Refit,
+    add_and_refit,
+    proposal,
+    select_effects,
+)
 from compensation.diagnose.report import (
     diagnosis_text,
     maps_png,
@@ -115,6 +122,7 @@ __all__ = [
     "GN_MAX_NFEV",
     "HINT_WINDOW",
     "PROFILE_POINTS",
+    "SELECT_EVIDENCE",
     "SELECT_STEPS",
     "Z_CRIT",
     "Candidate",
@@ -168,6 +176,7 @@ __all__ = [
     "predict",
     "prepared_runs",
     "profile_interval",
+    "proposal",
     "rank_candidates",
     "ranking_png",
     "refit_png",

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -27,6 +27,7 @@ __all__ = [
     "CHECK_FROM_FIT",
     "CHECK_TOP",
     "GN_MAX_NFEV",
+    "VARIANT_ROUNDS",
     "Candidate",
     "candidate_names",
     "check_best",
@@ -41,6 +42,9 @@ GN_MAX_NFEV = 30  # residual evaluations per Gauss-Newton start on the contact m
 # The full-simulation check of a candidate not linear in its parameters also refits from
 # the contact map's fit (docs/methods/diagnosis.md, "Where a refit starts").
 CHECK_FROM_FIT = True
+# Rounds of a variant scan (``Effect.variants``, then ``variants_near`` about the best):
+# the grid, then finer about its best until whole orders are reached.
+VARIANT_ROUNDS = 4
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,7 +61,9 @@ class Candidate:
     the solver's status; checked : refitted by full simulation; contact_fit : {name:
     value} of the fit on the contact map (before any such check): where a refit with the
     effect added starts; probability : its posterior probability among the model alone
-    and the ranked candidates (:func:`compensation.diagnose.evidence.posterior`).
+    and the ranked candidates (:func:`compensation.diagnose.evidence.posterior`);
+    settings : the constructor settings of the variant fitted (``Effect.variants``; empty
+    for an effect without), which the model gets when it is added.
     """
 
     name: str
@@ -77,6 +83,7 @@ class Candidate:
     checked: bool
     contact_fit: dict
     probability: float = float("nan")
+    settings: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         """The fields as a dict, in their order (the JSON record)."""
@@ -103,11 +110,12 @@ def candidate_names(model, candidates=None) -> list[str]:
     return [c for c in candidates if c not in model.effects]
 
 
-def fit_candidate(cls, cmap, y, Xf, lo_f, hi_f, noise, rng):
-    """(effect at its defaults, fitted :class:`BoundedGLS`) of effect class ``cls`` fitted
-    to the residual y (n,) mm jointly with the model's free columns Xf (n, q) (increments
-    within lo_f, hi_f (q,)): ``coef_`` = [the effect's parameters, the increments]."""
-    eff = cls()
+def fit_candidate(cls, cmap, y, Xf, lo_f, hi_f, noise, rng, settings=None):
+    """(effect at its defaults, fitted :class:`BoundedGLS`) of effect class ``cls`` (with
+    constructor ``settings``) fitted to the residual y (n,) mm jointly with the model's
+    free columns Xf (n, q) (increments within lo_f, hi_f (q,)): ``coef_`` = [the effect's
+    parameters, the increments]."""
+    eff = cls(**(settings or {}))
     ref = eff.theta
     lo_c, hi_c = eff.bounds
     lower, upper = np.r_[lo_c, lo_f], np.r_[hi_c, hi_f]
@@ -153,13 +161,46 @@ def _blind_starts(cls, th0, blind, rng) -> list[np.ndarray]:
     return starts
 
 
-def rank_candidates(names, model, cmap, resid, free, noise, tests, say):
+def best_variant(cls, cmap, y, free, noise, rng, ctx, rounds: int = VARIANT_ROUNDS):
+    """(effect, fit, settings, variants tried) of the best fit (least whitened sum of
+    squares) of effect class ``cls`` over its settings worth trying on the program of
+    ``ctx`` (``cls.variants``; then up to ``rounds - 1`` finer scans about the best,
+    ``cls.variants_near``), as :func:`fit_candidate`; None for the first three when no
+    setting is worth trying. Without ``ctx``: the defaults alone."""
+    Xf, lo_f, hi_f = free
+    options = cls.variants(ctx) if ctx is not None else [{}]
+    tried = []  # (whitened sum of squares, order tried, effect, fit, settings)
+    while options and rounds > 0:
+        for st in options:
+            eff, fit = fit_candidate(cls, cmap, y, Xf, lo_f, hi_f, noise, rng, st)
+            tried.append((fit.rss_, len(tried), eff, fit, st))
+        tried.sort(key=lambda t: t[:2])
+        rounds -= 1
+        options = cls.variants_near(ctx, [t[4] for t in tried]) if rounds > 0 else []
+    if not tried:
+        return None, None, None, 0
+    _, _, eff, fit, st = tried[0]
+    return eff, fit, st, len(tried)
+
+
+def _words(name, cls, params, settings) -> str:
+    """The fitted candidate in words (:func:`explain`), its settings after it."""
+    words = explain(name, cls, {k: v[0] for k, v in params.items()})
+    if settings:
+        words += " (" + ", ".join(f"{k} {v}" for k, v in settings.items()) + ")"
+    return words
+
+
+def rank_candidates(names, model, cmap, resid, free, noise, tests, say, ctx=None):
     """(candidates best BIC first, {name: (n, p) signature columns}, {name: (n,) fitted
     signature}) of the effects ``names`` fitted to the model's residual ``resid`` (n,) mm.
     ``free`` = (Xf (n, q), lo_f, hi_f (q,)): the model's free columns and their increments'
     bounds; ``tests`` = (the spatial test ``(resid, X) -> Moran Z``
     (:func:`compensation.diagnose.core.spatial_test`), the model's BIC, its residual sum
-    of squares mm^2)."""
+    of squares mm^2); ``ctx``: the first run's execution context, where an effect with
+    settings (``Effect.variants``) finds those worth trying. Such an effect is its best
+    variant, its BIC raised by 2 ln K for the K tried (the prior split over them; an
+    effect none of whose settings is worth trying on the program is left out)."""
     Xf, lo_f, hi_f = free
     spatial, bic0, rss0 = tests
     n, q = resid.size, Xf.shape[1]
@@ -168,7 +209,9 @@ def rank_candidates(names, model, cmap, resid, free, noise, tests, say):
     for name in names:
         say(f"candidate {name}")
         cls = model.effect_class(name)
-        eff, fit = fit_candidate(cls, cmap, resid, Xf, lo_f, hi_f, noise, rng)
+        eff, fit, settings, tried = best_variant(cls, cmap, resid, free, noise, rng, ctx)
+        if eff is None:
+            continue
         pc = len(cls.params)
         theta = fit.coef_[:pc]
         dof = n - pc - q
@@ -197,11 +240,11 @@ def rank_candidates(names, model, cmap, resid, free, noise, tests, say):
         rss = float(fit.residual_ @ fit.residual_)
         sigs[name] = fit.jac_[:, :pc]
         fitted_sigs[name] = fit.jac_[:, :pc] @ (theta - eff.theta)
-        b = bic(fit.rss_, n, pc + q)
+        b = bic(fit.rss_, n, pc + q) + 2 * math.log(tried)
         ranked.append(
             Candidate(
                 name=name,
-                explanation=explain(name, cls, {k: v[0] for k, v in params.items()}),
+                explanation=_words(name, cls, params, settings),
                 params=params,
                 units={p.name: p.unit for p in cls.params},
                 bic=b,
@@ -216,6 +259,7 @@ def rank_candidates(names, model, cmap, resid, free, noise, tests, say):
                 converged=fit.success_,
                 checked=False,
                 contact_fit={p.name: float(theta[i]) for i, p in enumerate(cls.params)},
+                settings=dict(settings),
             )
         )
     ranked.sort(key=lambda c: c.bic)
@@ -235,7 +279,7 @@ def check_best(ranked, rediagnose: Callable, model, noise, rss0, say) -> list[Ca
     close = [c for c in ranked[:CHECK_TOP] if c.bic - ranked[0].bic < CHECK_BIC]
     for idx, top in enumerate(close):
         say(f"check {top.name} by full simulation")
-        with_it = model.with_effect(top.name)
+        with_it = model.with_effect(top.name, settings=top.settings)
         inner = rediagnose(with_it, None)
         if CHECK_FROM_FIT and not model.effect_class(top.name).linear:
             # From the contact map's fit too: from its defaults a time constant has nothing
@@ -262,7 +306,7 @@ def checked(top: Candidate, inner, cls, noise, rss0) -> Candidate:
     return replace(
         top,
         params=params,
-        explanation=explain(top.name, cls, {k: v[0] for k, v in params.items()}),
+        explanation=_words(top.name, cls, params, top.settings),
         bic=b,
         delta_bic=b - (top.bic - top.delta_bic),
         whitened_rss=float(rw @ rw),

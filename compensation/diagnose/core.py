@@ -33,6 +33,7 @@ from compensation.diagnose.evidence import (
     confusable_pairs,
     interval,
     posterior,
+    probable_pairs,
     verdict,
 )
 from compensation.diagnose.noise import (
@@ -146,6 +147,12 @@ class Diagnosis:
     def subset(self) -> bool:
         """Whether the arrays hold a spread subset of the valid points."""
         return self.valid_points > self.residual.size
+
+    def settings_for(self, name: str) -> dict:
+        """The constructor settings effect ``name`` gets when it is added after this
+        diagnosis: its ranked variant's (``Candidate.settings``), else none (the
+        effect's defaults)."""
+        return next((dict(c.settings) for c in self.candidates if c.name == name), {})
 
     def start_for(self, name: str) -> dict[tuple[str, str], float] | None:
         """Where the refit of the model with effect ``name`` added starts
@@ -483,6 +490,7 @@ def diagnose(
     cache: dict | None = None,
     check_top: bool = True,
     start: dict | None = None,
+    rank_all: bool = False,
 ) -> Diagnosis:
     """Compare ``model`` with the measured ``points`` (a PointSet) of ``part`` cut in
     ``cell`` and rank the candidate effects the model lacks (default: every repeatable
@@ -496,8 +504,9 @@ def diagnose(
     frame's covariance and generating samples kept between calls on the same inputs;
     ``check_top``: refit the best candidates through the full simulation; ``start``:
     {(effect, param): value} where the refit of the model's "fit" parameters starts
-    (default: the effects' defaults; :meth:`Diagnosis.start_for` gives an added effect's).
-    ``progress`` takes messages."""
+    (default: the effects' defaults; :meth:`Diagnosis.start_for` gives an added effect's);
+    ``rank_all``: rank the candidates even with no systematic residual (what could hide
+    below the floor; the verdict is the same). ``progress`` takes messages."""
     say = progress or (lambda _msg: None)
     laps = _Laps()
     say("align and decompose the measurement")
@@ -559,11 +568,12 @@ def diagnose(
 
     names = candidate_names(model, candidates)
     ranked, sigs, fitted_sigs = [], {}, {}
-    if cmp.systematic:
+    if cmp.systematic or rank_all:
         tests = (cmp.spatial, cmp.bic, cmp.rss)
         free = (fit.Xf, fit.lo_f, fit.hi_f)
+        ctx = fit.prediction.execution.context  # the first run's: where variants are chosen
         ranked, sigs, fitted_sigs = rank_candidates(
-            names, model, fit.cmap, cmp.residual, free, noise, tests, say
+            names, model, fit.cmap, cmp.residual, free, noise, tests, say, ctx
         )
     if ranked and check_top:
         # The contact map is first order about the model's execution; a large missing
@@ -596,6 +606,7 @@ def diagnose(
     laps.lap("candidates")
     n = cmp.residual.size
     confusable = confusable_pairs(ranked, sigs, fitted_sigs, fit.Xf, noise, n)
+    confusable += probable_pairs(ranked, confusable)
     laps.lap("identifiability")
     conclusion = verdict(
         cmp.systematic, ranked, cmp.rss, noise, n, confusable, cmp.moran_z, cmp.offset_z

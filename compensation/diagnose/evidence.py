@@ -19,6 +19,7 @@ from compensation.diagnose.words import suggestion
 from metrology.decompose import Z_CRIT  # the decomposition's one-sided threshold, alpha = 0.01
 
 __all__ = [
+    "ALONE_P",
     "CONFUSABLE",
     "EVIDENCE_BIC",
     "Z_CRIT",
@@ -29,6 +30,7 @@ __all__ = [
     "interval",
     "leaves_no_pattern",
     "posterior",
+    "probable_pairs",
     "reproduce",
     "verdict",
 ]
@@ -36,6 +38,11 @@ __all__ = [
 CONFUSABLE = 0.95  # first canonical correlation above which two candidates are confusable
 _SHARE_PARTIAL = 0.5  # a candidate "partly explains" a residual it reduces this much
 EVIDENCE_BIC = 2.0  # two candidates this close in BIC are not told apart by the data
+# A first candidate below this posterior is named with its rivals, never alone: in the
+# calibration benchmark's 90 diagnoses the top stating under 0.7 was right in 4 of 21,
+# from 0.7 up in 40 of 41 (docs/performance.md, "Diagnosis calibration").
+ALONE_P = 0.7
+RIVALS_HOLD = 0.9  # ... the rivals named: the next by evidence until the set holds this
 # The posterior's temperature: the likelihood raised to 1 / T, as if the points carried
 # the information of n / T independent ones (the noise model leaves correlated error
 # out). Fitted on one datum scan's acceptance pool and checked on the other's and the
@@ -130,6 +137,36 @@ def correlated_pairs(ranked, sigs, fitted_sigs, Xf, noise, n) -> list[dict]:
     return out
 
 
+def probable_pairs(ranked, confusable, most: int = 4) -> list[dict]:
+    """Pairs of the first candidate, when its posterior is below ``ALONE_P``, and the next
+    by evidence (kind "probable"), until with those already named beside it they hold
+    ``RIVALS_HOLD`` of the posterior, at most ``most``; pairs in ``confusable`` are left
+    out. The evidence does not separate them; a verdict must not name the first alone."""
+    if not ranked or not ranked[0].probability < ALONE_P:
+        return []
+    best = ranked[0]
+    named = {n for p in confusable if best.name in p["pair"] for n in p["pair"]} - {best.name}
+    held = best.probability + sum(c.probability for c in ranked if c.name in named)
+    out = []
+    for c in ranked[1:]:
+        if held >= RIVALS_HOLD or len(out) >= most:
+            break
+        if c.name in named:
+            continue
+        out.append(
+            {
+                "pair": (best.name, c.name),
+                "kind": "probable",
+                "correlation": None,
+                "delta_bic": c.bic - best.bic,
+                "probabilities": (best.probability, c.probability),
+                "suggestion": suggestion(best.name, c.name),
+            }
+        )
+        held += c.probability
+    return out
+
+
 def evidence_pairs(ranked, n, confusable) -> list[dict]:
     """Pairs of the best candidate and another, both leaving no pattern, whose BIC are
     within ``EVIDENCE_BIC`` (kind "close": not even positive evidence, Kass & Raftery) or
@@ -197,7 +234,8 @@ def verdict(systematic, ranked, rss0, noise, n, confusable, z0, off0):
         halfway = c.z_after - Z_CRIT <= 0.5 * (z0 - Z_CRIT) or c.z_after < Z_CRIT
         if gain >= _SHARE_PARTIAL and halfway:
             return (
-                f"partly explained by {c.name}: {c.explanation}; a systematic residual "
+                f"partly explained by {c.name}{_beside(c, confusable)}: {c.explanation}; "
+                "a systematic residual "
                 f"remains (Moran Z {c.z_after:.2f} after it): add {c.name} and diagnose "
                 "again",
                 c.name,
@@ -212,16 +250,16 @@ def verdict(systematic, ranked, rss0, noise, n, confusable, z0, off0):
     )
 
 
-def _explained(c, confusable) -> str:
-    """The verdict naming candidate ``c`` as the missing effect, with the candidates it is
-    confusable with or that it does not exclude."""
+def _beside(c, confusable) -> str:
+    """The words after candidate ``c``'s name in a verdict: the candidates named beside
+    it, by how (confusable, not excluded, fitting better, not separated by the evidence)."""
 
     def named(kinds):
         pairs = [p["pair"] for p in confusable if c.name in p["pair"] and p["kind"] in kinds]
         return [b if a == c.name else a for a, b in pairs]
 
     alike, open_ = named(("correlated", "close")), named(("not excluded",))
-    better = named(("fits better",))
+    better, rivals = named(("fits better",)), named(("probable",))
     note = (" (confusable with " + ", ".join(alike) + ")") if alike else ""
     note += (
         f" (not excluded, fitting as well with more parameters: {', '.join(open_)})"
@@ -233,6 +271,19 @@ def _explained(c, confusable) -> str:
         if better
         else ""
     )
+    if rivals:
+        note += (
+            f" (probability {c.probability:.2f}; not separated by the evidence from "
+            + ", ".join(rivals)
+            + ")"
+        )
+    return note
+
+
+def _explained(c, confusable) -> str:
+    """The verdict naming candidate ``c`` as the missing effect, with the candidates named
+    beside it (:func:`_beside`)."""
+    note = _beside(c, confusable)
     return (
         f"missing effect: {c.name}{note}: {c.explanation}; adding it leaves RMS "
         f"{c.rms_after * 1000:.1f} um and Moran Z {c.z_after:.2f} (< {Z_CRIT})"

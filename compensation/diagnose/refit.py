@@ -11,9 +11,22 @@ from compensation.model import Model
 from metrology.report import measure
 from robotprog.program import nominal_program
 
-__all__ = ["SELECT_STEPS", "Refit", "add_and_refit", "select_effects"]
+__all__ = [
+    "SELECT_EVIDENCE",
+    "SELECT_STEPS",
+    "Refit",
+    "add_and_refit",
+    "proposal",
+    "select_effects",
+]
 
 SELECT_STEPS = 4  # effects added at most by select_effects
+# The posterior at which the selection adds the first candidate when the verdict names
+# none: one effect of two that neither explains alone (a gravity deflection beside
+# backlash, seen by a cut and an arm run: p 1.00, the cut's pattern up and the arm's
+# lack of fit still at the z's cap after it alone) is no missing effect, but the evidence
+# is decisive. The same bar as a verdict that stands alone (``suggest.SEPARATED_P``).
+SELECT_EVIDENCE = 0.9
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,7 +65,7 @@ def add_and_refit(part, cell, points, model: Model, add, **kw) -> Refit:
     steps = [diagnose(part, cell, points, model, **common)]
     current = model
     for name in add:
-        current = current.with_effect(name)
+        current = current.with_effect(name, settings=steps[-1].settings_for(name))
         start = steps[-1].start_for(name)
         steps.append(diagnose(part, cell, points, current, start=start, **common))
     return Refit(tuple(steps), tuple(add))
@@ -69,23 +82,39 @@ def _prepared(part, cell, points, kw: dict):
     return points, dict(program=program, measurement=meas, **kw)
 
 
+def proposal(d: Diagnosis) -> str | None:
+    """The effect a selection adds after diagnosis ``d``: none at the floor; the verdict's
+    missing effect (explained or partly); else the first candidate when it lowers the BIC
+    with a posterior of at least ``SELECT_EVIDENCE`` (by evidence: several effects that
+    neither explains alone)."""
+    if not d.systematic:
+        return None
+    if d.proposed is not None:
+        return d.proposed
+    top = d.candidates[0] if d.candidates else None
+    if top is not None and top.delta_bic < 0 and top.probability >= SELECT_EVIDENCE:
+        return top.name
+    return None
+
+
 def select_effects(part, cell, points, model: Model, *, max_steps: int = SELECT_STEPS, **kw):
     """Forward selection with a backward check: while the diagnosis finds a systematic
-    residual and proposes an effect, add it (refitted as in :func:`add_and_refit`); after
-    each addition, drop any effect added earlier whose removal does not raise the model's
-    BIC (the data do not need it once the new one is in). Stops at the floor, when nothing
-    is proposed, when the proposal was dropped before, or after ``max_steps`` additions.
-    Returns the path as a :class:`Refit` (``added``: "NAME" or "drop NAME" per step)."""
+    residual and :func:`proposal` names an effect, add it (refitted as in
+    :func:`add_and_refit`); after each addition, drop any effect added earlier whose
+    removal does not raise the model's BIC (the data do not need it once the new one is
+    in). Stops at the floor, when nothing is proposed, when the proposal was dropped
+    before, or after ``max_steps`` additions. Returns the path as a :class:`Refit`
+    (``added``: "NAME" or "drop NAME" per step)."""
     points, common = _prepared(part, cell, points, kw)
     steps = [diagnose(part, cell, points, model, **common)]
     actions: list[str] = []
     current, added, dropped = model, [], set()
     while len(added) < max_steps:
         last = steps[-1]
-        name = last.proposed
-        if not last.systematic or name is None or name in dropped:
+        name = proposal(last)
+        if name is None or name in dropped:
             break
-        current = current.with_effect(name)
+        current = current.with_effect(name, settings=last.settings_for(name))
         steps.append(diagnose(part, cell, points, current, start=last.start_for(name), **common))
         actions.append(name)
         added.append(name)

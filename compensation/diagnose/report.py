@@ -93,6 +93,8 @@ def diagnosis_text(d: Diagnosis, refit: Refit | None = None) -> str:
                 f"{c.get('delta_bic', 0):.1f} worse: not excluded",
                 "fits better": f"the second fits significantly better (F test, 5 %) with "
                 f"more parameters, BIC {c.get('delta_bic', 0):.1f} worse: not excluded",
+                "probable": "posterior probabilities {:.2f} and {:.2f}: the evidence does not "
+                "separate them".format(*c.get("probabilities", (0.0, 0.0))),
             }[c.get("kind", "correlated")]
             lines.append(f"  - {a} / {b} ({how}): {c['suggestion']}")
     if refit is not None:

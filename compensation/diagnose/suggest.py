@@ -1,18 +1,23 @@
-"""What to measure next when a diagnosis cannot tell its best candidates apart.
+"""What to measure next when a diagnosis cannot tell its best candidates apart, or when
+it reaches the floor and an effect could hide behind the model.
 
 Each experiment of a catalogue (a denser datum scan, the datums probed again, lines along
 the tool axis, a cut after a warm-up with a new cutter, a cut in another arm configuration,
 the same cut again, the arm measured with the tracker at 30 poses) is simulated under each
-competing hypothesis (the model with that candidate added at its fitted parameters, drawn
-within their uncertainty) and diagnosed together with the runs already measured; its score
-is the expected probability that the right hypothesis then ranks first, the competing
-hypotheses weighted equally, per cost; the best is the cheapest of those about as likely
-to decide as the best. Units: mm, s; costs in blanks and minutes of probing. The method:
-docs/methods/diagnosis.md, "Suggesting the next experiment".
+hypothesis and diagnosed together with the runs already measured. The hypotheses: with a
+systematic residual, the competing candidates (the model with each added at its fitted
+parameters, drawn within their uncertainty); at the floor, "nothing more" (the model as
+fitted) and each candidate the measurement cannot exclude (added at values drawn within
+its interval there: what could hide behind the model). The score is the expected
+probability that the right hypothesis then ranks first, the hypotheses weighted equally,
+per cost; the best is the cheapest of those about as likely to decide as the best. Units:
+mm, s; costs in blanks and minutes of probing. The method: docs/methods/diagnosis.md,
+"Suggesting the next experiment".
 """
 
 from __future__ import annotations
 
+import textwrap
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -30,10 +35,12 @@ from robotprog.ik import IKError
 __all__ = [
     "BLANK_MINUTES",
     "COMPETING",
+    "NOTHING",
     "SEPARATED_P",
     "Suggestion",
     "catalogue",
     "competing",
+    "hypotheses",
     "new_runs",
     "separated",
     "suggest",
@@ -138,16 +145,28 @@ def catalogue(grid=GRID, datums=DATUMS) -> list[tuple[str, str, tuple[Experiment
 # The competing hypotheses simulated at most: with ten effects tried, three left the truth
 # out in a pool case (joint offsets fourth behind a tilt, the tool frame and a drift).
 COMPETING = 5
+NOTHING = "nothing more"  # the hypothesis, at the floor, that the model is complete
 
 
 def competing(d: Diagnosis, most: int = COMPETING) -> list:
     """The candidates the diagnosis cannot tell apart: its first and those named beside
-    it (confusable with or not excluded by it), best first, at most ``most``."""
+    it (confusable with or not excluded by it), then, while they hold less than
+    ``SEPARATED_P`` of the posterior, the next by evidence (a first of probability 0.44
+    with nothing named beside it has rivals all the same); best first, at most
+    ``most``."""
     if not d.candidates:
         return []
     top = d.candidates[0]
     beside = {n for p in d.confusable if top.name in p["pair"] for n in p["pair"]}
-    return [c for c in d.candidates if c.name == top.name or c.name in beside][:most]
+    out = [c for c in d.candidates if c.name == top.name or c.name in beside][:most]
+    held = sum(c.probability for c in out)
+    for c in d.candidates:
+        if held >= SEPARATED_P or len(out) >= most:
+            break
+        if c not in out:
+            out.append(c)
+            held += c.probability
+    return sorted(out, key=d.candidates.index)
 
 
 def separated(d: Diagnosis) -> bool:
@@ -157,18 +176,45 @@ def separated(d: Diagnosis) -> bool:
     return len(comp) <= 1 and (not comp or comp[0].probability >= SEPARATED_P)
 
 
+def hypotheses(part, cell, runs, d: Diagnosis, *, candidates=None, dexels=(100, 15), cache=None):
+    """(the diagnosis the hypotheses are drawn from, [(name, candidate or None)]) for the
+    suggestion after diagnosis ``d`` of ``runs``: with a systematic residual its competing
+    candidates (none when the first stands alone); at the floor, :data:`NOTHING` (None)
+    and every candidate (``candidates``: names, default all the model lacks) fitted to the
+    residual there, best BIC first: what the measurement cannot exclude behind the model."""
+    if d.systematic:
+        return d, [] if separated(d) else [(c.name, c) for c in competing(d)]
+    start = {tuple(k.split(".", 1)): v[0] for k, v in d.fitted.items()}
+    floor = diagnose(
+        part,
+        cell,
+        runs,
+        d.model,
+        candidates=candidates,
+        check_top=False,
+        rank_all=True,
+        dexels=dexels,
+        cache=cache,
+        start=start or None,
+    )
+    return floor, [(NOTHING, None)] + [(c.name, c) for c in floor.candidates]
+
+
 def _hypothesis_model(d: Diagnosis, cand, rng: np.random.Generator):
     """The user's model at its fitted values with candidate ``cand`` added at values drawn
-    about its fit (normal, the 95 % half-width / 1.96 as standard deviation, in bounds)."""
+    about its fit (normal, the 95 % half-width / 1.96 as standard deviation, in bounds);
+    ``cand`` None: the fitted model alone."""
     fitted = {tuple(k.split(".", 1)): v[0] for k, v in d.fitted.items()}
     model = d.model.with_values(fitted) if fitted else d.model
+    if cand is None:
+        return model
     cls = model.effect_class(cand.name)
     bounds = {p.name: p.bounds for p in cls.params}
     values = {}
     for name, (v, lo, hi) in cand.params.items():
         sd = max(hi - lo, 0.0) / (2 * 1.96)
         values[name] = float(np.clip(v + sd * rng.standard_normal(), *bounds[name]))
-    return model.with_effect(cand.name, **values)
+    return model.with_effect(cand.name, settings=cand.settings, **values)
 
 
 def _world(part, cell, model, sigma_w: float, probe_radius: float, seed: int, arm=None):
@@ -227,43 +273,49 @@ def suggest(
     dexels=(100, 15),
     dt: float = 2.0,
     keys=None,
+    candidates=None,
     progress=None,
 ) -> list[Suggestion]:
     """The catalogued experiments (``keys``: a subset by key) scored for diagnosis ``d``
     of ``points`` (a PointSet or the runs of a measurement), best first (the best score
     among those whose ``p_right`` is within one simulation of the highest): each
-    simulated ``seeds`` times under each competing hypothesis and diagnosed with the runs
-    measured (only the competitors as candidates, the linearised ranking); ``dt`` s per
-    probed point. Empty when the first candidate is separated already."""
+    simulated under each of the :func:`hypotheses` (``seeds`` times each of
+    ``COMPETING``'s worth, at least once each) and diagnosed with the runs measured
+    (the hypotheses' candidates only, the linearised ranking); ``dt`` s per probed
+    point; ``candidates``: the names looked for behind a model at its floor. Empty when
+    the first candidate stands alone."""
     say = progress or (lambda _msg: None)
-    comp = competing(d)
-    if separated(d):
-        return []
     runs = prepared_runs(part, cell, points)
-    names = [c.name for c in comp]
+    cache: dict = {}
+    say("hypotheses")
+    base, hyps = hypotheses(part, cell, runs, d, candidates=candidates, dexels=dexels, cache=cache)
+    if len(hyps) < 2:
+        return []
+    names = [h for h, c in hyps if c is not None]
     # Equal weights over the hypotheses the data cannot exclude: the BIC posteriors are
     # overconfident at the top (docs/methods/diagnosis.md, "Probabilities"), and telling
-    # the competitors apart is the point.
-    weights = np.full(len(comp), 1.0 / len(comp))
+    # the competitors apart is the point. The simulations a hypothesis: the budget of
+    # COMPETING hypotheses spread over more (the floor's), so the cost stays bounded.
+    weights = np.full(len(hyps), 1.0 / len(hyps))
+    per = max(1, seeds * COMPETING // len(hyps)) if len(hyps) > COMPETING else seeds
     radius = runs[0].points.probe_radius
     sigma_w = float(d.noise.get("white_sigma_mm", d.floor))
     if len(runs) > 1:  # the first run's: a stack of runs states their mean
         sigma_w = float(d.internals["noise"].parts[0].sigma)
     stated = [r.measurement.stated_sigma() for r in runs if r.arm]
     arm = next((s for s in stated if s is not None), None)
-    cache: dict = {}
     out = []
     for e_idx, (key, words, exps) in enumerate(catalogue()):
         if keys is not None and key not in keys:
             continue
         hits, failed, kept = {}, 0, []
-        for h_idx, cand in enumerate(comp):
+        for h_idx, (hname, cand) in enumerate(hyps):
             won = 0
-            for s in range(seeds):
-                say(f"{key}: if {cand.name} ({s + 1}/{seeds})")
+            for s in range(per):
+                say(f"{key}: if {hname} ({s + 1}/{per})")
                 seed = int(np.random.SeedSequence((2026, e_idx, h_idx, s)).generate_state(1)[0])
                 rng = np.random.default_rng(seed)
-                model_h = _hypothesis_model(d, cand, rng)
+                model_h = _hypothesis_model(base, cand, rng)
                 world = _world(part, cell, model_h, sigma_w, radius, seed % (2**31), arm)
                 try:
                     new = new_runs(part, cell, world, exps, session=1 + s, setups=kept)
@@ -286,13 +338,16 @@ def suggest(
                     # alignment refuses: a simulation that tells nothing, counted a miss.
                     failed += 1
                     continue
-                won += bool(dd.candidates) and dd.candidates[0].name == cand.name
+                if cand is None:  # the model complete: nothing systematic left
+                    won += not dd.systematic
+                else:
+                    won += bool(dd.candidates) and dd.candidates[0].name == hname
             if new is None:
                 break
-            hits[cand.name] = won / seeds
-        if len(hits) < len(comp):
+            hits[hname] = won / per
+        if len(hits) < len(hyps):
             continue  # not feasible in this cell
-        p = float(sum(w * hits[c.name] for w, c in zip(weights, comp, strict=True)))
+        p = float(sum(w * hits[h] for w, (h, _) in zip(weights, hyps, strict=True)))
         cuts = [e for e in exps if e.kind == "cut"]
         n_points = sum(
             (e.n_u or GRID[0]) * (e.n_v or GRID[1])
@@ -308,16 +363,23 @@ def suggest(
     # The cheapest of those about as likely to decide as the best (within one simulation
     # of it, the scores' resolution): a cheap experiment that decides less often is no
     # bargain when the question stays open after it.
-    step = 1.0 / (seeds * len(comp))
+    step = 1.0 / (per * len(hyps))
     best = max((s.p_right for s in out), default=0.0)
     out.sort(key=lambda s: (s.p_right < best - step - 1e-9, -s.score, s.key))
     return out
 
 
-def suggested_plan(best: Suggestion, d: Diagnosis, session: int = 1) -> str:
+def suggested_plan(best: Suggestion, session: int = 1) -> str:
     """The text of ``suggested_plan.toml``: the best suggestion as a plan of its own
     session, with why in its comment."""
-    comp = ", ".join(c.name for c in competing(d))
+    hyps = [h for h in best.by_hypothesis if h != NOTHING]
+    if NOTHING in best.by_hypothesis:
+        why_open = (
+            "the model leaves no systematic residual, but an effect could hide behind it "
+            f"({', '.join(hyps)})"
+        )
+    else:
+        why_open = f"{', '.join(hyps)} fit the measurement about as well"
     many = len(best.experiments) > 1
     exps = tuple(
         replace(e, name=f"{best.key}-{i + 1}" if many else best.key)
@@ -325,11 +387,11 @@ def suggested_plan(best: Suggestion, d: Diagnosis, session: int = 1) -> str:
     )
     plan = Plan(f"suggested-{best.key}", exps, description=best.words, session=session)
     why = (
-        f"Suggested by robomill diagnose: {comp} fit the measurement about as well.\n"
+        f"Suggested by robomill diagnose: {why_open}. "
         f"{best.words[0].upper() + best.words[1:]}: in simulation the right one then ranks "
-        f"first with probability {best.p_right:.2f}\n"
+        f"first with probability {best.p_right:.2f} "
         f"({best.blanks} blank, {best.probing_min:.0f} min of probing). Run it "
-        "(robomill simulate --plan, or on the cell), then diagnose\n"
+        "(robomill simulate --plan, or on the cell), then diagnose "
         "the measurements together: robomill diagnose OLD NEW/measurement.toml ..."
     )
-    return plan_toml(plan, why)
+    return plan_toml(plan, "\n".join(textwrap.wrap(why, 88)))

@@ -76,6 +76,19 @@ class Effect(ABC):
     # named candidates until a measurement of several experiments separates them.
     default_candidate: ClassVar[bool] = True
 
+    @classmethod
+    def variants(cls, ctx: ExecutionContext) -> list[dict]:
+        """Constructor settings worth trying as a candidate on the program of ``ctx``, each
+        a dict for ``cls(**setting)``: the defaults alone, unless the effect has discrete
+        settings no fit can choose (a transmission error's joint and order)."""
+        return [{}]
+
+    @classmethod
+    def variants_near(cls, ctx: ExecutionContext, ranked: list[dict]) -> list[dict]:
+        """Settings to try after those ``ranked`` (every one tried so far, best fit
+        first): a finer scan about the best; none by default."""
+        return []
+
     @property
     def moves_still_arm(self) -> bool:
         """Whether the effect moves the tool of the still arm, the spindle off (what a

@@ -110,7 +110,7 @@ class TransmissionError(Effect):
     params = tuple(Param(name, "rad", 0.0, (-_BOUND, _BOUND)) for name in ("a1", "b1", "a2", "b2"))
     # Its default settings (joint 1, order 1) are a zero offset and a slope on one cut; it
     # is worth trying only with the settings of :meth:`variants`.
-    default_candidate = False  # see Effect.default_candidate
+    default_candidate = True  # see Effect.default_candidate
 
     def __init__(self, joint: int = 1, order: int = 1, **values: float) -> None:
         super().__init__(**values)
@@ -225,6 +225,38 @@ class TransmissionError(Effect):
         for j, (lo, hi) in bands.items():
             orders = np.unique(np.round(np.geomspace(lo, hi, min(per, hi - lo + 1))))
             out += [{"joint": j, "order": int(n)} for n in orders]
+        return out
+
+    @classmethod
+    def variants_near(
+        cls, ctx: ExecutionContext, ranked: list[dict], joints: int = 3, most: int = 24
+    ) -> list[dict]:
+        """For the best order of each of the ``joints`` best joints in ``ranked`` (every
+        setting tried, best fit first), the orders of that joint between its nearest tried
+        neighbours not tried yet: every whole order when there are at most ``most``, else
+        ``most`` on a geometric grid. A grid variant captures a true order N only within
+        about half a period over the cut (:meth:`variants`), and two joints that turn
+        together alias one another on the grid (joint 1 at order 450 on the blade looked
+        like joint 4 at 108): so the scan narrows about each joint's best, a round at a
+        time, until whole orders are reached."""
+        out, seen_joints = [], []
+        tried = {(t["joint"], t["order"]) for t in ranked}
+        for best in ranked:
+            j = best["joint"]
+            if j in seen_joints:
+                continue
+            seen_joints.append(j)
+            if len(seen_joints) > joints:
+                break
+            n = best["order"]
+            grid = sorted(o for jj, o in tried if jj == j)
+            k = grid.index(n)
+            lo = grid[k - 1] if k > 0 else max(0, 2 * n - grid[k + 1]) if len(grid) > 1 else 0
+            hi = grid[k + 1] if k + 1 < len(grid) else 2 * n - lo
+            orders = np.arange(max(lo, 0) + 1, hi)
+            if orders.size > most:
+                orders = np.unique(np.round(np.geomspace(orders[0], orders[-1], most)))
+            out += [{"joint": j, "order": int(o)} for o in orders if (j, int(o)) not in tried]
         return out
 
     def __repr__(self) -> str:

@@ -10,9 +10,12 @@ them, each at 2 to 8 times the floor (its signature's RMS at the measured points
 that would need more than 80 % of a bound twenty times is scaled down to it), in a world
 of the nominal model's effects with path noise and no gross outliers. Per case: one cut
 diagnosed (the truth first, or named beside the first; a verdict naming one effect alone,
-wrong); when the first does not stand alone, the suggested experiment (``--suggest``'s
-scoring) run in the same world and diagnosed with the first cut (the truth first), for a
-pair up to two, the second suggested after the first (both found by the selection).
+wrong); when the first does not stand alone or the cut is at the floor, the suggested
+experiment (``--suggest``'s scoring; at the floor, what could hide behind the model) run
+in the same world and diagnosed with the first cut (the truth first); for a
+pair up to two, each suggested after the selection over the runs so far when the cut
+alone does not call for one (at the floor: what could hide behind the selection), both
+found by the selection over every run.
 """
 
 from __future__ import annotations
@@ -184,35 +187,48 @@ def run_case(case) -> dict:
         "systematic": d.systematic,
     }
     first = RunPoints(sim.points, cell, program, None, "first")
-    # Up to one suggested experiment for one hidden effect, two for a pair (the second
-    # suggested after diagnosing the first with the cut), each a session of its own.
     runs, dj, suggested = [first], d, []
-    for k in range(len(truth)):
-        if not dj.candidates or separated(dj):
-            break
-        ranked = suggest(part, cell, runs if k else sim.points, dj, dexels=DEXELS, seeds=seeds)
-        if not ranked:
-            break
-        suggested.append(ranked[0].key)
-        runs += new_runs(part, cell, world, ranked[0].experiments, session=k + 1)
-        dj = diagnose(part, cell, runs, model, dexels=DEXELS, cache={})
-    row["suggested"] = suggested or None
     if len(truth) == 1:
+        # At most one suggested experiment, when the first does not stand alone (at the
+        # floor: what could hide behind the model).
+        if not dj.systematic or not separated(dj):
+            ranked = suggest(part, cell, runs, dj, dexels=DEXELS, seeds=seeds)
+            if ranked:
+                suggested.append(ranked[0].key)
+                runs += new_runs(part, cell, world, ranked[0].experiments, session=1)
+                dj = diagnose(part, cell, runs, model, dexels=DEXELS, cache={})
         row["first_after"] = bool(dj.candidates) and dj.candidates[0].name in truth
         row["found_after"] = row["first_after"]
         # At the floor with the truth added: no spatial pattern, no datum-frame offset left.
         c = next((c for c in dj.candidates if c.name in truth), None)
         row["at_floor_after"] = c is not None and max(c.z_after, c.offset_z_after) < Z_CRIT
     else:
-        if len(runs) > 1:
+        # Up to two experiments, each a session of its own, as a user would go: from the
+        # cut, when its first does not stand alone, the experiment that separates the
+        # competitors (``diagnose --suggest``); else, and after each experiment, the
+        # selection over the runs and the experiment suggested from its last step
+        # (``diagnose --select --suggest``: at the floor, what could hide behind it).
+        sel = None
+        for k in range(2):
+            if k == 0 and dj.candidates and not separated(dj):
+                basis = dj
+            else:
+                sel = select_effects(part, cell, runs, model, dexels=DEXELS)
+                basis = sel.steps[-1]
+            ranked = suggest(part, cell, runs, basis, dexels=DEXELS, seeds=seeds)
+            if not ranked:
+                break
+            suggested.append(ranked[0].key)
+            runs += new_runs(part, cell, world, ranked[0].experiments, session=k + 1)
+            sel = None
+        if sel is None:
             sel = select_effects(part, cell, runs, model, dexels=DEXELS)
-        else:
-            sel = select_effects(part, cell, sim.points, model, dexels=DEXELS, program=program)
         final = set(sel.steps[-1].model.effects) - set(model.effects)
         row["found_after"] = truth <= final
         row["first_after"] = row["found_after"]
         row["selected"] = sorted(final)
         row["at_floor_after"] = not sel.steps[-1].systematic
+    row["suggested"] = suggested or None
     row["seconds"] = round(time.perf_counter() - t0, 1)
     return row
 
@@ -223,12 +239,17 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--seeds", type=int, default=SEEDS)
     ap.add_argument("--update-docs", action="store_true")
+    ap.add_argument("--only", help="comma-separated case indices (a look at a few; no docs)")
     args = ap.parse_args()
     os.environ.setdefault("ROBOMILL_THREADS", "1")
     os.environ["ROBOMILL_POOL_SEEDS"] = str(args.seeds)
     t0 = time.perf_counter()
+    pool = cases(args.cases)
+    if args.only:
+        pool = [pool[int(i)] for i in args.only.split(",")]
+        args.update_docs = False
     with ProcessPoolExecutor(args.jobs) as ex:
-        rows = list(ex.map(run_case, cases(args.cases)))
+        rows = list(ex.map(run_case, pool))
     wall = time.perf_counter() - t0
     for r in rows:
         print(json.dumps(r))
