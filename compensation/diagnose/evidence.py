@@ -32,6 +32,7 @@ __all__ = [
     "posterior",
     "probable_pairs",
     "reproduce",
+    "rivals",
     "verdict",
 ]
 
@@ -146,24 +147,31 @@ def probable_pairs(ranked, confusable, most: int = 4) -> list[dict]:
         return []
     best = ranked[0]
     named = {n for p in confusable if best.name in p["pair"] for n in p["pair"]} - {best.name}
-    held = best.probability + sum(c.probability for c in ranked if c.name in named)
+    return [
+        {
+            "pair": (best.name, c.name),
+            "kind": "probable",
+            "correlation": None,
+            "delta_bic": c.bic - best.bic,
+            "probabilities": (best.probability, c.probability),
+            "suggestion": suggestion(best.name, c.name),
+        }
+        for c in rivals(ranked, named, RIVALS_HOLD, most)
+    ]
+
+
+def rivals(ranked, named, hold: float, most: int) -> list:
+    """The candidates after the first of ``ranked`` (best first), by evidence and not in
+    ``named`` (names), taken until with the first and those named they hold ``hold`` of
+    the posterior probability, at most ``most``."""
+    held = ranked[0].probability + sum(c.probability for c in ranked if c.name in named)
     out = []
     for c in ranked[1:]:
-        if held >= RIVALS_HOLD or len(out) >= most:
+        if held >= hold or len(out) >= most:
             break
-        if c.name in named:
-            continue
-        out.append(
-            {
-                "pair": (best.name, c.name),
-                "kind": "probable",
-                "correlation": None,
-                "delta_bic": c.bic - best.bic,
-                "probabilities": (best.probability, c.probability),
-                "suggestion": suggestion(best.name, c.name),
-            }
-        )
-        held += c.probability
+        if c.name not in named:
+            out.append(c)
+            held += c.probability
     return out
 
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from cam.stats import CHI3_95
 from compensation.diagnose.core import Diagnosis, diagnose
+from compensation.diagnose.evidence import rivals
 from compensation.diagnose.runs import RunPoints, prepared_runs
 from compensation.experiments import Experiment, Plan, configured, histories, plan_toml
 from compensation.model import build_effects
@@ -159,13 +160,8 @@ def competing(d: Diagnosis, most: int = COMPETING) -> list:
     top = d.candidates[0]
     beside = {n for p in d.confusable if top.name in p["pair"] for n in p["pair"]}
     out = [c for c in d.candidates if c.name == top.name or c.name in beside][:most]
-    held = sum(c.probability for c in out)
-    for c in d.candidates:
-        if held >= SEPARATED_P or len(out) >= most:
-            break
-        if c not in out:
-            out.append(c)
-            held += c.probability
+    named = {c.name for c in out} - {top.name}
+    out += rivals(d.candidates, named, SEPARATED_P, most - len(out))
     return sorted(out, key=d.candidates.index)
 
 
