@@ -253,10 +253,6 @@ def load_plan(path: str | Path) -> Plan:
         )
     seen: set[str] = set()
     exps = tuple(_experiment(path, text, i, t, seen) for i, t in enumerate(tables))
-    if not any(e.kind == "cut" for e in exps):
-        raise InputFileError(
-            path, "experiment", "needs at least one cut (an arm measurement alone measures no part)"
-        )
     session = 0
     if "session" in data:
         spec = (0, 1e6, "(session)", False, False, True)
@@ -514,8 +510,6 @@ def load_measurement(path: str | Path) -> Measurement:
             )
         last_end = end
         runs.append(Run(exp, Path(f), start, end, blank))
-    if not any(r.experiment.kind == "cut" for r in runs):
-        raise InputFileError(path, "experiment", "needs at least one cut")
     return Measurement(
         str(data["part"]),
         str(data.get("cell", "")),

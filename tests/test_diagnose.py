@@ -893,6 +893,7 @@ def test_selection_drops_an_effect_the_data_no_longer_need(monkeypatch):
         moran_z: float = 0.0
         offset_z: float = 0.0
         candidates: tuple = ()
+        confusable: tuple = ()
 
         def start_for(self, name):
             return {}
@@ -910,3 +911,27 @@ def test_selection_drops_an_effect_the_data_no_longer_need(monkeypatch):
     assert res.added == (A, B, f"drop {A}")
     assert set(res.steps[-1].model.effects) - set(base.effects) == {B}
     assert [r["added"] for r in res.table()] == ["", A, B, f"drop {A}"]
+
+    # The swap: A reaches the floor, but C, its rival where A was proposed (within 10 in
+    # BIC there), does better in its place: C is added and A dropped; C's own rival A,
+    # swapped out, does not come back. A rival 10 or more behind is not tried.
+    from types import SimpleNamespace as NS
+
+    C = "ToolWear"
+    table = {
+        frozenset(): (True, A, 100.0),
+        frozenset({A}): (False, None, 60.0),
+        frozenset({C}): (False, None, 50.0),
+        frozenset({A, C}): (False, None, 58.0),
+    }
+    for c_bic, swapped in ((55.0, True), (60.0, False)):
+        ranked = (NS(name=A, bic=50.0), NS(name=C, bic=c_bic))
+
+        def fake_ranked(part, cell, points, model, ranked=ranked, **kw):
+            d = fake(part, cell, points, model, **kw)
+            first = len(d.model.effects) == len(base.effects)  # where A is proposed
+            return dataclasses.replace(d, candidates=ranked if first else ())
+
+        monkeypatch.setattr(refit, "diagnose", fake_ranked)
+        res = refit.select_effects(None, None, None, base, program=object(), measurement=object())
+        assert res.added == ((A, C, f"drop {A}") if swapped else (A,))

@@ -230,8 +230,9 @@ def test_a_plan_reads_back_from_its_own_text(tmp_path):
     arm_only.write_text(
         PLAN.split("[[experiment]]")[0] + '[[experiment]]\nname = "a"\nkind = "arm"\n'
     )
-    with pytest.raises(InputFileError, match="needs at least one cut"):
-        load_plan(arm_only)
+    # The arm measured alone is a plan (the one --suggest may write after a cut); what
+    # needs a cut is the diagnosis over every measurement (tests/test_diagnose_arm.py).
+    assert [e.kind for e in load_plan(arm_only).experiments] == ["arm"]
 
 
 @pytest.fixture(scope="module")

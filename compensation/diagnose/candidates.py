@@ -63,7 +63,11 @@ class Candidate:
     effect added starts; probability : its posterior probability among the model alone
     and the ranked candidates (:func:`compensation.diagnose.evidence.posterior`);
     settings : the constructor settings of the variant fitted (``Effect.variants``; empty
-    for an effect without), which the model gets when it is added.
+    for an effect without), which the model gets when it is added; covariance : (p, p)
+    rows of the effect's parameters' covariance from the fit on the contact map (the
+    model's free parameters marginalised, each parameter with the spread of a uniform
+    prior over its bounds as a weak prior: ``parameter_covariance``), in the order of
+    ``params``.
     """
 
     name: str
@@ -84,6 +88,7 @@ class Candidate:
     contact_fit: dict
     probability: float = float("nan")
     settings: dict = field(default_factory=dict)
+    covariance: tuple = ()
 
     def as_dict(self) -> dict:
         """The fields as a dict, in their order (the JSON record)."""
@@ -260,6 +265,7 @@ def rank_candidates(names, model, cmap, resid, free, noise, tests, say, ctx=None
                 checked=False,
                 contact_fit={p.name: float(theta[i]) for i, p in enumerate(cls.params)},
                 settings=dict(settings),
+                covariance=tuple(tuple(map(float, row)) for row in fit.cov_[:pc, :pc]),
             )
         )
     ranked.sort(key=lambda c: c.bic)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from compensation.diagnose.candidates import CHECK_BIC
 from compensation.diagnose.core import Diagnosis, diagnose
 from compensation.diagnose.runs import prepared_runs
 from compensation.model import Model
@@ -14,10 +15,12 @@ from robotprog.program import nominal_program
 __all__ = [
     "SELECT_EVIDENCE",
     "SELECT_STEPS",
+    "SWAP_RIVALS",
     "Refit",
     "add_and_refit",
     "proposal",
     "select_effects",
+    "swap_rivals",
 ]
 
 SELECT_STEPS = 4  # effects added at most by select_effects
@@ -102,33 +105,103 @@ def select_effects(part, cell, points, model: Model, *, max_steps: int = SELECT_
     residual and :func:`proposal` names an effect, add it (refitted as in
     :func:`add_and_refit`); after each addition, drop any effect added earlier whose
     removal does not raise the model's BIC (the data do not need it once the new one is
-    in). Stops at the floor, when nothing is proposed, when the proposal was dropped
+    in). When nothing more is proposed, each added effect is tried against its rivals
+    where it was proposed (:func:`swap_rivals`): a rival that in its place lowers the BIC
+    is added and the effect dropped, and the forward steps go on from there. Stops at the
+    floor, when nothing is proposed and no swap helps, when the proposal was dropped
     before, or after ``max_steps`` additions. Returns the path as a :class:`Refit`
     (``added``: "NAME" or "drop NAME" per step)."""
     points, common = _prepared(part, cell, points, kw)
     steps = [diagnose(part, cell, points, model, **common)]
     actions: list[str] = []
     current, added, dropped = model, [], set()
+    proposed_at: dict[str, Diagnosis] = {}  # the diagnosis that proposed each added effect
+    quick = {**common, "candidates": [], "check_top": False}  # the model's fit alone
+
+    def add(name: str, last: Diagnosis, start=None) -> None:
+        nonlocal current
+        current = current.with_effect(name, settings=last.settings_for(name))
+        start = last.start_for(name) if start is None else start
+        steps.append(diagnose(part, cell, points, current, start=start, **common))
+        actions.append(name)
+        added.append(name)
+        proposed_at[name] = last
+
+    def drop(earlier: str, start) -> None:
+        nonlocal current
+        current = current.without_effect(earlier)
+        added.remove(earlier)
+        dropped.add(earlier)
+        steps.append(diagnose(part, cell, points, current, start=start, **common))
+        actions.append(f"drop {earlier}")
+
+    swaps = 0
     while len(added) < max_steps:
         last = steps[-1]
         name = proposal(last)
-        if name is None or name in dropped:
+        if name is not None and name not in dropped:
+            add(name, last)
+            for earlier in added[:-1]:
+                start = _fitted_start(steps[-1], exclude=earlier)
+                without = current.without_effect(earlier)
+                if diagnose(part, cell, points, without, start=start, **quick).bic <= steps[-1].bic:
+                    drop(earlier, start)
+            continue
+        # Nothing more to add: would a rival do better in an added effect's place?
+        swap = None
+        if swaps < max_steps:
+            swap = _best_swap(part, cell, points, last, (added, proposed_at, dropped), quick)
+        if swap is None:
             break
-        current = current.with_effect(name, settings=last.settings_for(name))
-        steps.append(diagnose(part, cell, points, current, start=last.start_for(name), **common))
-        actions.append(name)
-        added.append(name)
-        quick = {**common, "candidates": [], "check_top": False}  # the model's fit alone
-        for earlier in added[:-1]:
-            without = current.without_effect(earlier)
-            start = _fitted_start(steps[-1], exclude=earlier)
-            if diagnose(part, cell, points, without, start=start, **quick).bic <= steps[-1].bic:
-                current = without
-                added.remove(earlier)
-                dropped.add(earlier)
-                steps.append(diagnose(part, cell, points, without, start=start, **common))
-                actions.append(f"drop {earlier}")
+        swaps += 1
+        earlier, rival = swap
+        where = proposed_at[earlier]
+        start = {**_fitted_start(steps[-1], exclude=earlier), **(where.start_for(rival) or {})}
+        add(rival, where, start)
+        drop(earlier, _fitted_start(steps[-1], exclude=earlier))
     return Refit(tuple(steps), tuple(actions))
+
+
+SWAP_RIVALS = 3  # rivals tried in an added effect's place at most
+
+
+def swap_rivals(d: Diagnosis, name: str, most: int = SWAP_RIVALS) -> list[str]:
+    """The rivals of effect ``name`` in diagnosis ``d`` (where it was proposed): the
+    candidates named beside it (confusable, not excluded, probable) and those whose BIC
+    was within ``CHECK_BIC`` of its own there (a rival far behind where the effect was
+    proposed does not fit in its place), best BIC first, at most ``most``."""
+    beside = {n for p in d.confusable if name in p["pair"] for n in p["pair"]} - {name}
+    own = next((c.bic for c in d.candidates if c.name == name), None)
+    return [
+        c.name
+        for c in d.candidates
+        if c.name != name and (c.name in beside or (own is not None and c.bic - own < CHECK_BIC))
+    ][:most]
+
+
+def _best_swap(part, cell, points, last: Diagnosis, path, quick):
+    """(effect, rival) whose swap lowers the BIC of ``last`` (the current model's
+    diagnosis) the most; ``path`` = (the added effects, {effect: the diagnosis that proposed
+    it}, the dropped effects); each rival refitted from the model's fit less the effect and
+    from its own fit where the effect was proposed; None when none does."""
+    added, proposed_at, dropped = path
+    current = last.model
+    # The model refitted from its own fit, as each swap is: no swap wins by its start.
+    again = diagnose(part, cell, points, current, start=_fitted_start(last, exclude=""), **quick)
+    best, best_bic = None, min(last.bic, again.bic)
+    for earlier in added:
+        where = proposed_at[earlier]
+        for rival in swap_rivals(where, earlier):
+            if rival in current.effects or rival in dropped:
+                continue
+            model = current.without_effect(earlier).with_effect(
+                rival, settings=where.settings_for(rival)
+            )
+            start = {**_fitted_start(last, exclude=earlier), **(where.start_for(rival) or {})}
+            b = diagnose(part, cell, points, model, start=start, **quick).bic
+            if b < best_bic:
+                best, best_bic = (earlier, rival), b
+    return best
 
 
 def _fitted_start(d: Diagnosis, exclude: str) -> dict[tuple[str, str], float]:

@@ -25,7 +25,9 @@ import numpy as np
 from cam.stats import CHI3_95
 from compensation.diagnose.core import Diagnosis, diagnose
 from compensation.diagnose.evidence import rivals
+from compensation.diagnose.profile import is_scale
 from compensation.diagnose.runs import RunPoints, prepared_runs
+from compensation.effects.solver import prior_precision
 from compensation.experiments import Experiment, Plan, configured, histories, plan_toml
 from compensation.model import build_effects
 from metrology.align import MisfitError
@@ -41,6 +43,7 @@ __all__ = [
     "Suggestion",
     "catalogue",
     "competing",
+    "draw_values",
     "hypotheses",
     "new_runs",
     "separated",
@@ -198,19 +201,48 @@ def hypotheses(part, cell, runs, d: Diagnosis, *, candidates=None, dexels=(100, 
 
 def _hypothesis_model(d: Diagnosis, cand, rng: np.random.Generator):
     """The user's model at its fitted values with candidate ``cand`` added at values drawn
-    about its fit (normal, the 95 % half-width / 1.96 as standard deviation, in bounds);
-    ``cand`` None: the fitted model alone."""
+    about its fit (:func:`draw_values`); ``cand`` None: the fitted model alone."""
     fitted = {tuple(k.split(".", 1)): v[0] for k, v in d.fitted.items()}
     model = d.model.with_values(fitted) if fitted else d.model
     if cand is None:
         return model
     cls = model.effect_class(cand.name)
-    bounds = {p.name: p.bounds for p in cls.params}
-    values = {}
-    for name, (v, lo, hi) in cand.params.items():
-        sd = max(hi - lo, 0.0) / (2 * 1.96)
-        values[name] = float(np.clip(v + sd * rng.standard_normal(), *bounds[name]))
+    values = draw_values(cand, cls, cls(**cand.settings).theta, rng)
     return model.with_effect(cand.name, settings=cand.settings, **values)
+
+
+def draw_values(cand, cls, ref: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
+    """{param: value} of effect class ``cls`` drawn about candidate ``cand``'s fit, in its
+    bounds. The size parameters (all but scales such as a time constant) jointly: normal
+    with the information of the fit (``cand.covariance`` less its uniform bounds prior)
+    and a prior as large as the effect seen (each parameter's standard deviation the
+    fitted change from ``ref`` (p,), the defaults, as RMS over the size parameters in units
+    of their bounds' widths, times its width). So a direction the measurement cannot see
+    is drawn about as large as the directions it sees, not across the bounds (there a
+    joint offset's spread of 6 mrad made every experiment decide in simulation), and the
+    first run's own signature stays within its noise (independent draws of correlated
+    parameters do not). A scale parameter, and every parameter of a candidate without a
+    covariance or fitted at its defaults: normal, the 95 % half-width / 1.96 as standard
+    deviation."""
+    names = [p.name for p in cls.params]
+    lo = np.array([p.bounds[0] for p in cls.params], float)
+    hi = np.array([p.bounds[1] for p in cls.params], float)
+    v = np.array([cand.params[n][0] for n in names], float)
+    half = np.array([max(cand.params[n][2] - cand.params[n][1], 0.0) / 2 for n in names])
+    out = v + half / 1.96 * rng.standard_normal(v.size)
+    size = np.array([not is_scale(p) for p in cls.params])
+    C = np.asarray(cand.covariance, float)
+    width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+    u = (v - np.asarray(ref, float))[size] / width[size]
+    tau = float(np.sqrt(np.mean(u**2))) if size.any() else 0.0
+    if C.shape == (v.size, v.size) and tau > 0:
+        w = width[size]
+        info = np.linalg.pinv(C[np.ix_(size, size)]) - np.diag(prior_precision(lo, hi)[size])
+        ev, V = np.linalg.eigh(0.5 * (info + info.T))
+        info = (V * np.clip(ev, 0.0, None)) @ V.T + np.diag(1.0 / (tau * w) ** 2)
+        ev, V = np.linalg.eigh(info)
+        out[size] = v[size] + V @ (rng.standard_normal(ev.size) / np.sqrt(ev))
+    return {n: float(x) for n, x in zip(names, np.clip(out, lo, hi), strict=True)}
 
 
 def _world(part, cell, model, sigma_w: float, probe_radius: float, seed: int, arm=None):
@@ -273,13 +305,14 @@ def suggest(
     progress=None,
 ) -> list[Suggestion]:
     """The catalogued experiments (``keys``: a subset by key) scored for diagnosis ``d``
-    of ``points`` (a PointSet or the runs of a measurement), best first (the best score
-    among those whose ``p_right`` is within one simulation of the highest): each
-    simulated under each of the :func:`hypotheses` (``seeds`` times each of
-    ``COMPETING``'s worth, at least once each) and diagnosed with the runs measured
-    (the hypotheses' candidates only, the linearised ranking); ``dt`` s per probed
-    point; ``candidates``: the names looked for behind a model at its floor. Empty when
-    the first candidate stands alone."""
+    of ``points`` (a PointSet or the runs of a measurement), each simulated under each of
+    the :func:`hypotheses` (``seeds`` times each of ``COMPETING``'s worth, at least once
+    each) and diagnosed with the runs measured (the hypotheses' candidates only, the
+    linearised ranking). Best first: those whose ``p_right`` is within one simulation of
+    the highest are simulated as often again, and the best score among those of them
+    with the highest ``p_right`` leads. ``dt`` s per probed point; ``candidates``: the
+    names looked for behind a model at its floor. Empty when the first candidate stands
+    alone."""
     say = progress or (lambda _msg: None)
     runs = prepared_runs(part, cell, points)
     cache: dict = {}
@@ -300,24 +333,25 @@ def suggest(
         sigma_w = float(d.internals["noise"].parts[0].sigma)
     stated = [r.measurement.stated_sigma() for r in runs if r.arm]
     arm = next((s for s in stated if s is not None), None)
-    out = []
-    for e_idx, (key, words, exps) in enumerate(catalogue()):
-        if keys is not None and key not in keys:
-            continue
-        hits, failed, kept = {}, 0, []
+
+    def wins(key, exps, kept, sims) -> tuple[dict, int] | None:
+        """({hypothesis: simulations ranking it right}, failed) of experiment ``exps``
+        over simulations ``sims`` of every hypothesis; None when the cell cannot run it."""
+        won, failed = {}, 0
         for h_idx, (hname, cand) in enumerate(hyps):
-            won = 0
-            for s in range(per):
-                say(f"{key}: if {hname} ({s + 1}/{per})")
-                seed = int(np.random.SeedSequence((2026, e_idx, h_idx, s)).generate_state(1)[0])
+            won[hname] = 0
+            for s in sims:
+                say(f"{key}: if {hname} ({s + 1}/{sims[-1] + 1})")
+                # The same draws and noise for every experiment (common random numbers):
+                # their scores differ by what the experiments see, not by the draws.
+                seed = int(np.random.SeedSequence((2026, h_idx, s)).generate_state(1)[0])
                 rng = np.random.default_rng(seed)
                 model_h = _hypothesis_model(base, cand, rng)
                 world = _world(part, cell, model_h, sigma_w, radius, seed % (2**31), arm)
                 try:
                     new = new_runs(part, cell, world, exps, session=1 + s, setups=kept)
                 except IKError:  # an arm configuration the cell cannot reach
-                    new = None
-                    break
+                    return None
                 try:
                     dd = diagnose(
                         part,
@@ -335,14 +369,13 @@ def suggest(
                     failed += 1
                     continue
                 if cand is None:  # the model complete: nothing systematic left
-                    won += not dd.systematic
+                    won[hname] += not dd.systematic
                 else:
-                    won += bool(dd.candidates) and dd.candidates[0].name == hname
-            if new is None:
-                break
-            hits[hname] = won / per
-        if len(hits) < len(hyps):
-            continue  # not feasible in this cell
+                    won[hname] += bool(dd.candidates) and dd.candidates[0].name == hname
+        return won, failed
+
+    def scored(key, words, exps, won, failed, n) -> Suggestion:
+        hits = {h: won[h] / n for h, _ in hyps}
         p = float(sum(w * hits[h] for w, (h, _) in zip(weights, hyps, strict=True)))
         cuts = [e for e in exps if e.kind == "cut"]
         n_points = sum(
@@ -355,13 +388,37 @@ def suggest(
         minutes = (n_points * dt + arm_s) / 60.0
         blanks = len(cuts)
         cost = blanks + minutes / BLANK_MINUTES
-        out.append(Suggestion(key, words, exps, blanks, minutes, p, hits, p / cost, failed))
-    # The cheapest of those about as likely to decide as the best (within one simulation
-    # of it, the scores' resolution): a cheap experiment that decides less often is no
+        return Suggestion(key, words, exps, blanks, minutes, p, hits, p / cost, failed)
+
+    done = {}  # key: (words, experiments, setups kept, wins, failed)
+    for key, words, exps in catalogue():
+        if keys is not None and key not in keys:
+            continue
+        kept: list = []
+        got = wins(key, exps, kept, list(range(per)))
+        if got is not None:  # else not feasible in this cell
+            done[key] = (words, exps, kept, *got)
+    out = [scored(k, w, e, won, f, per) for k, (w, e, _, won, f) in done.items()]
+    # The cheapest of those about as likely to decide as the best: within one simulation
+    # of it (the scores' resolution: a tenth of the score at two simulations for each of
+    # five hypotheses), those are simulated as often again, and of them the cheapest of
+    # the best at that resolution. A cheap experiment that decides less often is no
     # bargain when the question stays open after it.
     step = 1.0 / (per * len(hyps))
     best = max((s.p_right for s in out), default=0.0)
-    out.sort(key=lambda s: (s.p_right < best - step - 1e-9, -s.score, s.key))
+    close = [s.key for s in out if s.p_right >= best - step - 1e-9]
+    if len(close) > 1:
+        for key in close:
+            words, exps, kept, won, failed = done[key]
+            got = wins(key, exps, kept, list(range(per, 2 * per)))
+            if got is None:  # a draw of poses the cell cannot reach: the first round stands
+                continue
+            won = {h: won[h] + got[0][h] for h in won}
+            out = [s for s in out if s.key != key]
+            out.append(scored(key, words, exps, won, failed + got[1], 2 * per))
+        best = max(s.p_right for s in out if s.key in close)
+        step = 0.0
+    out.sort(key=lambda s: (s.key not in close, s.p_right < best - step - 1e-9, -s.score, s.key))
     return out
 
 
