@@ -390,3 +390,27 @@ def test_a_warm_up_heats_before_the_cut(setup):
         0, :3, 2
     ]
     assert dz0 == pytest.approx(0.08 * (1 - np.exp(-6.0)), rel=1e-3)
+
+
+def test_the_arm_measured_alone_simulates_and_is_diagnosed_only_beside_a_cut(tmp_path):
+    """A plan of an arm measurement alone (what --suggest may write after a cut) runs and
+    writes its manifest; diagnosed alone it is refused in one line, nothing written."""
+    plan = tmp_path / "arm.toml"
+    plan.write_text(
+        PLAN.split("[[experiment]]")[0]
+        + '[[experiment]]\nname = "arm"\nkind = "arm"\nposes = 12\nspread_deg = 30\n'
+    )
+    args = ["simulate", str(XIONG), "--cell", str(CELL), "--plan", str(plan), "-o"]
+    res = CliRunner().invoke(main, [*args, str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    manifest = tmp_path / "out" / "xiong2020-blade" / "measurement.toml"
+    m = load_measurement(manifest)
+    assert [(r.label, r.experiment.kind, r.file.name) for r in m.runs] == [
+        ("arm", "arm", "poses.csv")
+    ]
+    model = ROOT / "samples" / "models" / "nominal.toml"
+    diag = ["diagnose", str(manifest), "--part", str(XIONG), "--cell", str(CELL)]
+    res = CliRunner().invoke(main, [*diag, "--model", str(model), "-o", str(tmp_path / "d")])
+    assert res.exit_code == 2 and "runs: only arm measurements" in res.output, res.output
+    written = [p for p in (tmp_path / "d").rglob("*") if not p.name.startswith(".robomill")]
+    assert "Traceback" not in res.output and not written

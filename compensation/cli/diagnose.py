@@ -233,7 +233,10 @@ def _read_measurements(paths, part, part_file, cell):
             runs.append(RunPoints(load_points(path, datums=datums), label=shown(path)))
     if runs and all(r.arm for r in runs):
         raise InputFileError(
-            paths[0], "runs", "no cut: a diagnosis of the machined surface needs at least one"
+            paths[0],
+            "runs",
+            "only arm measurements: a diagnosis of the machined surface needs a cut's points "
+            "beside them (give the cut's point file or manifest too)",
         )
     return runs
 

@@ -186,21 +186,26 @@ def _best_swap(part, cell, points, last: Diagnosis, path, quick):
     from its own fit where the effect was proposed; None when none does."""
     added, proposed_at, dropped = path
     current = last.model
+    tries = [
+        (earlier, rival)
+        for earlier in added
+        for rival in swap_rivals(proposed_at[earlier], earlier)
+        if rival not in current.effects and rival not in dropped
+    ]
+    if not tries:
+        return None
     # The model refitted from its own fit, as each swap is: no swap wins by its start.
     again = diagnose(part, cell, points, current, start=_fitted_start(last, exclude=""), **quick)
     best, best_bic = None, min(last.bic, again.bic)
-    for earlier in added:
+    for earlier, rival in tries:
         where = proposed_at[earlier]
-        for rival in swap_rivals(where, earlier):
-            if rival in current.effects or rival in dropped:
-                continue
-            model = current.without_effect(earlier).with_effect(
-                rival, settings=where.settings_for(rival)
-            )
-            start = {**_fitted_start(last, exclude=earlier), **(where.start_for(rival) or {})}
-            b = diagnose(part, cell, points, model, start=start, **quick).bic
-            if b < best_bic:
-                best, best_bic = (earlier, rival), b
+        model = current.without_effect(earlier).with_effect(
+            rival, settings=where.settings_for(rival)
+        )
+        start = {**_fitted_start(last, exclude=earlier), **(where.start_for(rival) or {})}
+        b = diagnose(part, cell, points, model, start=start, **quick).bic
+        if b < best_bic:
+            best, best_bic = (earlier, rival), b
     return best
 
 
