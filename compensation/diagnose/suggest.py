@@ -217,11 +217,10 @@ def draw_values(cand, cls, ref: np.ndarray, rng: np.random.Generator) -> dict[st
     with the information of the fit (``cand.covariance`` less its uniform bounds prior)
     and a prior as large as the effect seen (each parameter's standard deviation the
     fitted change from ``ref`` (p,), the defaults, as RMS over the size parameters in units
-    of their bounds' widths, times its width). So a direction the measurement cannot see
-    is drawn about as large as the directions it sees, not across the bounds (there a
-    joint offset's spread of 6 mrad made every experiment decide in simulation), and the
-    first run's own signature stays within its noise (independent draws of correlated
-    parameters do not). A scale parameter, and every parameter of a candidate without a
+    of their bounds' widths, times its width): a direction the measurement cannot see is
+    drawn about as large as the directions it sees, and the runs' own signature stays
+    within their noise (docs/methods/diagnosis.md, "Suggesting the next experiment"). A
+    scale parameter, and every parameter of a candidate without a
     covariance or fitted at its defaults: normal, the 95 % half-width / 1.96 as standard
     deviation."""
     names = [p.name for p in cls.params]
