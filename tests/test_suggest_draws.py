@@ -27,9 +27,10 @@ def _candidate(theta, J, s2):
 
 
 def test_the_draws_keep_what_the_data_see_and_size_the_rest_like_the_effect():
-    # The data see only ax + ay (a tilt seen along one direction), 1e-4 rad, to 1e-6.
+    # The data see only ax + ay (a tilt seen along one direction): (ax + ay) / sqrt(2)
+    # to 1e-6 rad (||J (1, 1) / sqrt(2)||^2 / s2 = 1e12), the difference not at all.
     n, s2 = 200, 1.0
-    J = np.ones((n, 2)) / np.sqrt(2 * n) / 1e-6  # ... so that sd(ax + ay) ~ 1e-6 rad
+    J = np.ones((n, 2)) / np.sqrt(2 * n) / 1e-6
     theta = np.array([0.6e-4, 0.4e-4])
     cand = _candidate(theta, J, s2)
     rng = np.random.default_rng(7)
