@@ -154,13 +154,17 @@ class Experiment:
 @dataclass(frozen=True)
 class Plan:
     """A plan's name, description and experiments (in the order they run); ``session``
-    numbers the day it runs on (a simulated world draws its noise per session and run)."""
+    numbers the day it runs on (a simulated world draws its noise per session and run);
+    ``tool_cut_mm`` the length (mm) the cutter of its first cut has cut before this plan,
+    for a plan that goes on with a cutter used earlier (its first cut keeps the cutter:
+    ``new_tool`` false)."""
 
     name: str
     experiments: tuple[Experiment, ...]
     description: str = ""
     path: Path | None = field(default=None, compare=False)
     session: int = 0
+    tool_cut_mm: float = 0.0
 
 
 def placement(exp: Experiment) -> np.ndarray:
@@ -238,7 +242,7 @@ def load_plan(path: str | Path) -> Plan:
         text,
         data,
         PLAN_SCHEMA,
-        {"format", "version", "name", "description", "session", "experiment"},
+        {"format", "version", "name", "description", "session", "tool_cut_mm", "experiment"},
     )
     for key in ("name", "description"):
         if key in data and not isinstance(data[key], str):
@@ -257,9 +261,34 @@ def load_plan(path: str | Path) -> Plan:
     if "session" in data:
         spec = (0, 1e6, "(session)", False, False, True)
         session = check_number(path, text, "", "session", data["session"], spec)
+    used = _tool_cut(path, text, data, exps)
     return Plan(
-        str(data.get("name", path.stem)), exps, str(data.get("description", "")), path, session
+        str(data.get("name", path.stem)),
+        exps,
+        str(data.get("description", "")),
+        path,
+        session,
+        used,
     )
+
+
+def _tool_cut(path, text, data: dict, exps) -> float:
+    """The file's ``tool_cut_mm`` (0 without it), checked: a length, and only where the
+    first cut keeps its cutter (with a new one, a length cut before would be ignored)."""
+    if "tool_cut_mm" not in data:
+        return 0.0
+    spec = (0.0, 1e8, "mm", False, False, False)
+    used = check_number(path, text, "", "tool_cut_mm", data["tool_cut_mm"], spec)
+    first = next((e for e in exps if e.kind == "cut"), None)
+    if used and (first is None or first.new_tool):
+        raise InputFileError(
+            path,
+            "tool_cut_mm",
+            "the length the cutter cut before this plan needs a first cut that keeps it "
+            + ("(no cut here)" if first is None else f"(experiment {first.name} has new_tool = true)"),
+            line_of_key(text, "", "tool_cut_mm"),
+        )
+    return used
 
 
 def plan_toml(plan: Plan, comment: str = "") -> str:
@@ -270,6 +299,8 @@ def plan_toml(plan: Plan, comment: str = "") -> str:
         head.append(f"description = {_q(plan.description)}")
     if plan.session:
         head.append(f"session = {plan.session}")
+    if plan.tool_cut_mm:
+        head.append(f"tool_cut_mm = {plan.tool_cut_mm:.3f}  # the cutter's length cut before")
     return "\n".join(head) + "\n\n" + "\n".join(e.toml() for e in plan.experiments)
 
 
@@ -323,7 +354,7 @@ def diagnosis_runs(part, cell, m: Measurement, progress=None):
         cell_k, program = configured(part, cell, run.experiment)
         setups.append((cell_k, program))
         lengths.append(program_cut_length(program, part))
-    hist = histories(m.runs, lengths)
+    hist = histories(m.runs, lengths, m.tool_cut_mm)
     out = []
     for run, su, h in zip(m.runs, setups, hist, strict=True):
         if su is None:
@@ -373,7 +404,8 @@ class Run:
 @dataclass(frozen=True)
 class Measurement:
     """A measurement of several runs of one part in one cell: the part's and the cell's
-    names, the plan's name, and the runs in the order they ran; ``path`` the manifest."""
+    names, the plan's name, and the runs in the order they ran; ``path`` the manifest;
+    ``tool_cut_mm`` the plan's (the length its first cutter had cut before it, mm)."""
 
     part: str
     cell: str
@@ -381,19 +413,21 @@ class Measurement:
     runs: tuple[Run, ...]
     path: Path | None = None
     world: str = ""
+    tool_cut_mm: float = 0.0
 
     def file(self, run: Run) -> Path:
         """The run's file as a path (relative to the manifest's folder)."""
         return run.file if self.path is None else self.path.parent / run.file
 
 
-def histories(runs, cut_lengths) -> list[History]:
+def histories(runs, cut_lengths, tool_cut_mm: float = 0.0) -> list[History]:
     """Per run, what the cell did before it (:class:`robotprog.execution.History`): the
     earlier cuts' intervals (their warm-ups included) and its own warm-up, in the run's own
     time, whether it heats (cuts do, arm
     measurements do not), and the cutter's cut length (mm) since the last new tool, from
-    ``cut_lengths`` (per run, mm; 0 for arm runs)."""
-    out, length = [], 0.0
+    ``cut_lengths`` (per run, mm; 0 for arm runs) and ``tool_cut_mm``, what the first
+    cutter had cut before these runs."""
+    out, length = [], float(tool_cut_mm)
     for k, run in enumerate(runs):
         if run.experiment.kind == "cut" and run.experiment.new_tool and run.blank == 1:
             length = 0.0
@@ -425,6 +459,8 @@ def measurement_toml(m: Measurement) -> str:
     ]
     if m.world:
         lines.append(f"world = {_q(m.world)}  # simulated: the world that ran it")
+    if m.tool_cut_mm:
+        lines.append(f"tool_cut_mm = {m.tool_cut_mm:.3f}  # the plan's: the cutter's length cut before")
     for r in m.runs:
         lines.append("")
         lines += r.experiment.toml().rstrip("\n").splitlines()
@@ -452,7 +488,7 @@ def load_measurement(path: str | Path) -> Measurement:
         text,
         data,
         MEASUREMENT_SCHEMA,
-        {"format", "version", "part", "cell", "plan", "world", "experiment"},
+        {"format", "version", "part", "cell", "plan", "world", "tool_cut_mm", "experiment"},
     )
     if "part" not in data:
         raise InputFileError(path, "part", "needs the part's name (the part file's name)")
@@ -517,4 +553,5 @@ def load_measurement(path: str | Path) -> Measurement:
         tuple(runs),
         path,
         str(data.get("world", "")),
+        _tool_cut(path, text, data, [r.experiment for r in runs]),
     )

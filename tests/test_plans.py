@@ -122,6 +122,36 @@ def test_wear_accumulates_across_cuts_until_a_new_tool(setup):
     assert [run.label for run in pr.measurement.runs] == ["a-1", "a-2", "b"]
 
 
+def test_a_plan_goes_on_with_a_cutter_used_before(setup, tmp_path):
+    """``tool_cut_mm``: the first cut of a plan keeps a cutter that has cut that far in an
+    earlier session; its radius is the fresh one less rate x that length, and the manifest
+    and the diagnosis's histories carry the length."""
+    part, cell, world = setup
+    rate, before = 0.05, 250.0
+    w = _world(world, ToolWear(rate=rate))
+    small = {"n_u": 3, "n_v": 2, "datum_points": 3}
+    fresh = run_plan(part, cell, w, Plan("fresh", (Experiment("a", "cut", **small),)))
+    plan = Plan("kept", (Experiment("a", "cut", **small),), session=1, tool_cut_mm=before)
+    kept = run_plan(part, cell, w, plan)
+    np.testing.assert_allclose(
+        fresh.results[0].execution.radius - kept.results[0].execution.radius,
+        rate * before / 1000,
+        atol=1e-12,
+    )
+    write_plan_run(kept, tmp_path)
+    m = load_measurement(tmp_path / "measurement.toml")
+    assert m.tool_cut_mm == pytest.approx(before)
+    assert histories(m.runs, [100.0], m.tool_cut_mm)[0].cut_length == pytest.approx(before)
+    q = tmp_path / "q.toml"
+    q.write_text(plan_toml(plan))
+    assert load_plan(q).tool_cut_mm == pytest.approx(before)
+    # A length cut before, with a first cut on a new cutter: refused, by line and field.
+    q.write_text(plan_toml(plan).replace('kind = "cut"', 'kind = "cut"\nnew_tool = true'))
+    with pytest.raises(InputFileError) as exc:
+        load_plan(q)
+    assert "q.toml:5: tool_cut_mm: " in str(exc.value) and "new_tool = true" in str(exc.value)
+
+
 def test_the_arm_measured_with_the_tracker_is_forward_kinematics_of_the_true_arm(setup):
     part, cell, world = setup
     d = np.array([2e-4, -3e-4, 1e-4, 5e-4, -2e-4, 4e-4])

@@ -83,6 +83,7 @@ class Suggestion:
     by_hypothesis: dict
     score: float
     failed: int = 0  # simulations whose part the alignment refused (counted as misses)
+    tool_cut_mm: float = 0.0  # the plan's: what its first cutter cut before (one kept)
 
     def as_dict(self) -> dict:
         return {
@@ -94,6 +95,7 @@ class Suggestion:
             "by_hypothesis": dict(self.by_hypothesis),
             "score": self.score,
             "failed": self.failed,
+            "tool_cut_mm": self.tool_cut_mm,
         }
 
 
@@ -104,6 +106,14 @@ def catalogue(grid=GRID, datums=DATUMS) -> list[tuple[str, str, tuple[Experiment
     base = Experiment("next", "cut", new_tool=True, n_u=grid[0], n_v=grid[1], datum_points=datums)
     return [
         ("again", "the same cut on a new blank", (base,)),
+        # Wear shows as its growth over one cut, which the datum frame and a constant
+        # radius error partly take up; the cutter that made the first cut starts the next
+        # already worn by what it cut, an offset that only wear explains.
+        (
+            "same-cutter",
+            "the same cut on a new blank with the cutter of the last cut",
+            (replace(base, new_tool=False),),
+        ),
         (
             "dense-datums",
             f"a cut with the datum faces scanned densely ({4 * datums} points a face)",
@@ -124,10 +134,23 @@ def catalogue(grid=GRID, datums=DATUMS) -> list[tuple[str, str, tuple[Experiment
             "a cut after a 60 s warm-up of the spindle and arm",
             (replace(base, warm_s=60.0),),
         ),
+        # A spinning cutter is round, so the arm may turn freely about its axis; errors
+        # fixed in the tool frame (its calibration, a tilt, a drift's offset) turn with it,
+        # errors of the cutter's size (wear, runout) and of the part do not. At 90 degrees
+        # a tool-frame error along the feed, which the first cut cannot see, lies along the
+        # surface normal (at 30 degrees, half of it); at 180 the one across the feed
+        # changes sign. Measured on two pool cases of a hidden tool frame (a tilt and wear
+        # first after one cut): run, the 90-degree cut ranked the tool frame first at 0.95
+        # in one, the 180-degree cut at 0.59 in the other, the 30-degree cut in neither.
         (
             "other-arm",
-            "a cut with the arm turned 30 degrees about the tool axis",
-            (replace(base, phi_deg=30.0),),
+            "a cut with the arm turned 90 degrees about the tool axis",
+            (replace(base, phi_deg=90.0),),
+        ),
+        (
+            "reversed-arm",
+            "a cut with the arm turned 180 degrees about the tool axis",
+            (replace(base, phi_deg=180.0),),
         ),
         (
             "arm-poses",
@@ -264,14 +287,36 @@ def _world(part, cell, model, sigma_w: float, probe_radius: float, seed: int, ar
     return World("hypothesis", tuple(effects), seed, tracker, GRID, DATUMS, (100, 15))
 
 
-def new_runs(part, cell, world, exps, session: int, setups=None) -> list[RunPoints]:
+def keeps_cutter(exps) -> bool:
+    """Whether the first cut of experiments ``exps`` goes on with the cutter used before."""
+    first = next((e for e in exps if e.kind == "cut"), None)
+    return first is not None and not first.new_tool
+
+
+def cutter_used(part, runs) -> float:
+    """The length (mm) the cutter of the last cut of ``runs`` (:class:`RunPoints` with
+    their programs) has cut after it: what it had cut before (its history) and that cut."""
+    cuts = [r for r in runs if not r.arm and r.program is not None]
+    if not cuts:
+        return 0.0
+    last = cuts[-1]
+    before = 0.0 if last.history is None else last.history.cut_length
+    return before + program_cut_length(last.program, part)
+
+
+def new_runs(
+    part, cell, world, exps, session: int, setups=None, tool_cut_mm: float = 0.0
+) -> list[RunPoints]:
     """The runs (:class:`RunPoints`, labelled "next:...") the experiments ``exps`` give in
-    ``world`` as a session of their own (``session``: its number). ``setups``: a list that
+    ``world`` as a session of their own (``session``: its number); ``tool_cut_mm`` what
+    the cutter had cut before, where their first cut keeps it. ``setups``: a list that
     keeps each run's (cell, program) between calls with the same experiments, so that the
     diagnosis's cache, keyed by the program, serves them again."""
     from compensation.sim.plans import run_plan
 
-    pr = run_plan(part, cell, world, Plan("next", tuple(exps), session=session))
+    used = float(tool_cut_mm) if keeps_cutter(exps) else 0.0
+    plan = Plan("next", tuple(exps), session=session, tool_cut_mm=used)
+    pr = run_plan(part, cell, world, plan)
     if setups is None:
         setups = []
     if len(setups) != len(pr.measurement.runs):  # first call: configure and keep them
@@ -280,7 +325,7 @@ def new_runs(part, cell, world, exps, session: int, setups=None) -> list[RunPoin
             for r in pr.measurement.runs
         ]
     lengths = [0.0 if prog is None else program_cut_length(prog, part) for _, prog in setups]
-    hs = histories(pr.measurement.runs, lengths)
+    hs = histories(pr.measurement.runs, lengths, used)
     out = []
     for r, res, (c, prog), h in zip(pr.measurement.runs, pr.results, setups, hs, strict=True):
         if prog is None:  # an arm measurement: its poses, on the plan's clock
@@ -332,6 +377,7 @@ def suggest(
         sigma_w = float(d.internals["noise"].parts[0].sigma)
     stated = [r.measurement.stated_sigma() for r in runs if r.arm]
     arm = next((s for s in stated if s is not None), None)
+    used = cutter_used(part, runs)
 
     def wins(key, exps, kept, sims) -> tuple[dict, int] | None:
         """({hypothesis: simulations ranking it right}, failed) of experiment ``exps``
@@ -348,7 +394,9 @@ def suggest(
                 model_h = _hypothesis_model(base, cand, rng)
                 world = _world(part, cell, model_h, sigma_w, radius, seed % (2**31), arm)
                 try:
-                    new = new_runs(part, cell, world, exps, session=1 + s, setups=kept)
+                    new = new_runs(
+                        part, cell, world, exps, session=1 + s, setups=kept, tool_cut_mm=used
+                    )
                 except IKError:  # an arm configuration the cell cannot reach
                     return None
                 try:
@@ -387,7 +435,8 @@ def suggest(
         minutes = (n_points * dt + arm_s) / 60.0
         blanks = len(cuts)
         cost = blanks + minutes / BLANK_MINUTES
-        return Suggestion(key, words, exps, blanks, minutes, p, hits, p / cost, failed)
+        kept_mm = used if keeps_cutter(exps) else 0.0
+        return Suggestion(key, words, exps, blanks, minutes, p, hits, p / cost, failed, kept_mm)
 
     done = {}  # key: (words, experiments, setups kept, wins, failed)
     for key, words, exps in catalogue():
@@ -437,7 +486,13 @@ def suggested_plan(best: Suggestion, session: int = 1) -> str:
         replace(e, name=f"{best.key}-{i + 1}" if many else best.key)
         for i, e in enumerate(best.experiments)
     )
-    plan = Plan(f"suggested-{best.key}", exps, description=best.words, session=session)
+    plan = Plan(
+        f"suggested-{best.key}",
+        exps,
+        description=best.words,
+        session=session,
+        tool_cut_mm=best.tool_cut_mm,
+    )
     why = (
         f"Suggested by robomill diagnose: {why_open}. "
         f"{best.words[0].upper() + best.words[1:]}: in simulation the right one then ranks "

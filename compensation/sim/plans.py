@@ -138,7 +138,7 @@ def run_plan(part, cell, world: World, plan: Plan, progress=None) -> PlanRun:
                 clock += exp.warm_s  # every blank's cut after its warm-up
                 run = Run(exp, Path(label) / "points.csv", clock, clock + duration, b + 1)
                 lengths.append(program_cut_length(program, part))
-                hist = histories([*runs, run], [*lengths])[-1]
+                hist = histories([*runs, run], [*lengths], plan.tool_cut_mm)[-1]
                 sim = simulate(
                     part,
                     cell_k,
@@ -165,7 +165,7 @@ def run_plan(part, cell, world: World, plan: Plan, progress=None) -> PlanRun:
             q = arm_poses(cell, base_q, exp, rng)
             run = Run(exp, Path(exp.name) / "poses.csv", clock, clock + exp.dwell_s * exp.poses)
             lengths.append(0.0)
-            hist = histories([*runs, run], lengths)[-1]
+            hist = histories([*runs, run], lengths, plan.tool_cut_mm)[-1]
             results.append(
                 measure_arm(
                     cell,
@@ -181,7 +181,9 @@ def run_plan(part, cell, world: World, plan: Plan, progress=None) -> PlanRun:
             runs.append(run)
             clock = run.end_s
             k += 1
-    m = Measurement(part.name, cell.name, plan.name, tuple(runs), None, world.name)
+    m = Measurement(
+        part.name, cell.name, plan.name, tuple(runs), None, world.name, plan.tool_cut_mm
+    )
     return PlanRun(m, tuple(results), world, plan)
 
 

@@ -28,7 +28,13 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import numpy as np
+# One BLAS thread a worker, set before numpy starts its pool: the workers are the
+# parallelism (with two BLAS threads each, a second thread ran at about 25 % and the two
+# workers contended for the two cores).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 PARTS = ("xiong2020-blade", "cylinder-section", "twisted-blade")
@@ -195,7 +201,9 @@ def run_case(case) -> dict:
             ranked = suggest(part, cell, runs, dj, dexels=DEXELS, seeds=seeds)
             if ranked:
                 suggested.append(ranked[0].key)
-                runs += new_runs(part, cell, world, ranked[0].experiments, session=1)
+                runs += new_runs(
+                    part, cell, world, ranked[0].experiments, 1, tool_cut_mm=ranked[0].tool_cut_mm
+                )
                 dj = diagnose(part, cell, runs, model, dexels=DEXELS, cache={})
         row["first_after"] = bool(dj.candidates) and dj.candidates[0].name in truth
         row["found_after"] = row["first_after"]
@@ -219,7 +227,9 @@ def run_case(case) -> dict:
             if not ranked:
                 break
             suggested.append(ranked[0].key)
-            runs += new_runs(part, cell, world, ranked[0].experiments, session=k + 1)
+            runs += new_runs(
+                part, cell, world, ranked[0].experiments, k + 1, tool_cut_mm=ranked[0].tool_cut_mm
+            )
             sel = None
         if sel is None:
             sel = select_effects(part, cell, runs, model, dexels=DEXELS)
