@@ -281,11 +281,11 @@ def _tool_cut(path, text, data: dict, exps) -> float:
     used = check_number(path, text, "", "tool_cut_mm", data["tool_cut_mm"], spec)
     first = next((e for e in exps if e.kind == "cut"), None)
     if used and (first is None or first.new_tool):
+        why = "no cut here" if first is None else f"experiment {first.name} has new_tool = true"
         raise InputFileError(
             path,
             "tool_cut_mm",
-            "the length the cutter cut before this plan needs a first cut that keeps it "
-            + ("(no cut here)" if first is None else f"(experiment {first.name} has new_tool = true)"),
+            f"the length the cutter cut before this plan needs a first cut that keeps it ({why})",
             line_of_key(text, "", "tool_cut_mm"),
         )
     return used
@@ -460,7 +460,7 @@ def measurement_toml(m: Measurement) -> str:
     if m.world:
         lines.append(f"world = {_q(m.world)}  # simulated: the world that ran it")
     if m.tool_cut_mm:
-        lines.append(f"tool_cut_mm = {m.tool_cut_mm:.3f}  # the plan's: the cutter's length cut before")
+        lines.append(f"tool_cut_mm = {m.tool_cut_mm:.3f}  # the plan's: what its cutter cut before")
     for r in m.runs:
         lines.append("")
         lines += r.experiment.toml().rstrip("\n").splitlines()

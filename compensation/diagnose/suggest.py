@@ -72,7 +72,8 @@ class Suggestion:
     session of its own), blanks and probing minutes, the expected probability that the
     right hypothesis ranks first after it (``p_right``), per hypothesis the fraction of
     simulations ranking it first, and ``score`` = p_right per cost (cost: blanks plus
-    probing minutes / ``BLANK_MINUTES``)."""
+    probing minutes / ``BLANK_MINUTES``); ``tool_cut_mm`` what the cutter its first cut
+    keeps had cut before (0 for a new cutter), the plan's key."""
 
     key: str
     words: str
@@ -83,7 +84,7 @@ class Suggestion:
     by_hypothesis: dict
     score: float
     failed: int = 0  # simulations whose part the alignment refused (counted as misses)
-    tool_cut_mm: float = 0.0  # the plan's: what its first cutter cut before (one kept)
+    tool_cut_mm: float = 0.0
 
     def as_dict(self) -> dict:
         return {
@@ -100,9 +101,10 @@ class Suggestion:
 
 
 def catalogue(grid=GRID, datums=DATUMS) -> list[tuple[str, str, tuple[Experiment, ...]]]:
-    """(key, words, experiments) of the experiments the suggestion tries, each a new blank
-    cut with a new cutter in a session of its own, probed on ``grid`` (n_u, n_v) and
-    ``datums`` points a datum plane unless the experiment changes it."""
+    """(key, words, experiments) of the experiments the suggestion tries, each in a session
+    of its own: cuts of a new blank with a new cutter (``same-cutter``: the last cut's),
+    probed on ``grid`` (n_u, n_v) and ``datums`` points a datum plane unless the
+    experiment changes it, and the arm measured at poses."""
     base = Experiment("next", "cut", new_tool=True, n_u=grid[0], n_v=grid[1], datum_points=datums)
     return [
         ("again", "the same cut on a new blank", (base,)),
