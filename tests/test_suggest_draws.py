@@ -68,3 +68,19 @@ def test_a_candidate_fitted_at_its_defaults_is_drawn_within_its_intervals():
     assert np.std(draws, axis=0) == pytest.approx(sd, rel=0.15)
     lo, hi = SpindleTilt().bounds
     assert np.all(draws >= lo) and np.all(draws <= hi)
+
+
+def test_a_fit_far_sharper_than_its_prior_draws_finite_values():
+    # Seen to 1e-14 rad along ax + ay (information 1e28) with an effect of 1e-4 rad (the
+    # prior's precision 1e8): rounding the sum of the two put an eigenvalue below zero and
+    # the draw at NaN (as in a pool case, where the whole pool stopped on it).
+    n, s2 = 200, 1.0
+    J = np.ones((n, 2)) / np.sqrt(2 * n) / 1e-14
+    J[:, 1] *= 1.0 + 1e-3
+    cand = _candidate(np.array([1e-4, 0.5e-4]), J, s2)
+    rng = np.random.default_rng(5)
+    draws = np.array(
+        [list(draw_values(cand, SpindleTilt, np.zeros(2), rng).values()) for _ in range(50)]
+    )
+    assert np.isfinite(draws).all()
+    assert np.abs(draws).max() < 1e-3  # about as large as the effect seen, not the bounds

@@ -17,12 +17,15 @@ mm, s; costs in blanks and minutes of probing. The method: docs/methods/diagnosi
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import textwrap
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from cam.stats import CHI3_95
+from cam.threads import thread_count
 from compensation.diagnose.core import Diagnosis, diagnose
 from compensation.diagnose.evidence import rivals
 from compensation.diagnose.profile import is_scale
@@ -259,12 +262,17 @@ def draw_values(cand, cls, ref: np.ndarray, rng: np.random.Generator) -> dict[st
     width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
     u = (v - np.asarray(ref, float))[size] / width[size]
     tau = float(np.sqrt(np.mean(u**2))) if size.any() else 0.0
-    if C.shape == (v.size, v.size) and tau > 0:
+    if C.shape == (v.size, v.size) and tau > 0 and np.isfinite(C).all():
         w = width[size]
         info = np.linalg.pinv(C[np.ix_(size, size)]) - np.diag(prior_precision(lo, hi)[size])
         ev, V = np.linalg.eigh(0.5 * (info + info.T))
-        info = (V * np.clip(ev, 0.0, None)) @ V.T + np.diag(1.0 / (tau * w) ** 2)
+        prior = 1.0 / (tau * w) ** 2
+        info = (V * np.clip(ev, 0.0, None)) @ V.T + np.diag(prior)
         ev, V = np.linalg.eigh(info)
+        # A positive semi-definite matrix plus the prior's diagonal has no eigenvalue below
+        # the prior's least; rounding can put one there (or below zero) when the fit's
+        # information is 1e12 times the prior's.
+        ev = np.maximum(ev, prior.min())
         out[size] = v[size] + V @ (rng.standard_normal(ev.size) / np.sqrt(ev))
     return {n: float(x) for n, x in zip(names, np.clip(out, lo, hi), strict=True)}
 
@@ -337,6 +345,38 @@ def new_runs(
     return out
 
 
+_WINS = None  # the scoring of one experiment, for the forked workers of _map_wins
+
+
+def _forked_wins(task):
+    key, exps, sims = task
+    return key, _WINS(key, exps, [], sims, tell=lambda _msg: None)
+
+
+def _map_wins(wins, tasks, say):
+    """(key, wins(key, exps, kept, sims)) of each task (key, exps, kept, sims), in the
+    tasks' order: on :func:`cam.threads.thread_count` forked processes when there are
+    more than one (each inherits the measured runs, the hypotheses and the diagnosis's
+    cache; a worker configures its experiment anew), else here, the setups kept. The
+    scores do not depend on it: every simulation's draws and seeds are its own."""
+    global _WINS
+    n = min(thread_count(), len(tasks))
+    if n <= 1 or "fork" not in mp.get_all_start_methods():
+        for key, exps, kept, sims in tasks:
+            yield key, wins(key, exps, kept, sims)
+        return
+    _WINS = wins
+    try:
+        with ProcessPoolExecutor(n, mp_context=mp.get_context("fork")) as ex:
+            futures = [ex.submit(_forked_wins, (k, e, sims)) for k, e, _, sims in tasks]
+            for fut in as_completed(futures):
+                say(f"{fut.result()[0]}: done")
+            results = [f.result() for f in futures]
+    finally:
+        _WINS = None
+    yield from results
+
+
 def suggest(
     part,
     cell,
@@ -381,14 +421,14 @@ def suggest(
     arm = next((s for s in stated if s is not None), None)
     used = cutter_used(part, runs)
 
-    def wins(key, exps, kept, sims) -> tuple[dict, int] | None:
+    def wins(key, exps, kept, sims, tell=say) -> tuple[dict, int] | None:
         """({hypothesis: simulations ranking it right}, failed) of experiment ``exps``
         over simulations ``sims`` of every hypothesis; None when the cell cannot run it."""
         won, failed = {}, 0
         for h_idx, (hname, cand) in enumerate(hyps):
             won[hname] = 0
             for s in sims:
-                say(f"{key}: if {hname} ({s + 1}/{sims[-1] + 1})")
+                tell(f"{key}: if {hname} ({s + 1}/{sims[-1] + 1})")
                 # The same draws and noise for every experiment (common random numbers):
                 # their scores differ by what the experiments see, not by the draws.
                 seed = int(np.random.SeedSequence((2026, h_idx, s)).generate_state(1)[0])
@@ -441,13 +481,12 @@ def suggest(
         return Suggestion(key, words, exps, blanks, minutes, p, hits, p / cost, failed, kept_mm)
 
     done = {}  # key: (words, experiments, setups kept, wins, failed)
-    for key, words, exps in catalogue():
-        if keys is not None and key not in keys:
-            continue
-        kept: list = []
-        got = wins(key, exps, kept, list(range(per)))
+    first = [(k, w, e) for k, w, e in catalogue() if keys is None or k in keys]
+    kept = {k: [] for k, _, _ in first}
+    for key, got in _map_wins(wins, [(k, e, kept[k], list(range(per))) for k, _, e in first], say):
         if got is not None:  # else not feasible in this cell
-            done[key] = (words, exps, kept, *got)
+            words, exps = next((w, e) for k, w, e in first if k == key)
+            done[key] = (words, exps, kept[key], *got)
     out = [scored(k, w, e, won, f, per) for k, (w, e, _, won, f) in done.items()]
     # The cheapest of those about as likely to decide as the best: within one simulation
     # of it (the scores' resolution: a tenth of the score at two simulations for each of
@@ -458,11 +497,11 @@ def suggest(
     best = max((s.p_right for s in out), default=0.0)
     close = [s.key for s in out if s.p_right >= best - step - 1e-9]
     if len(close) > 1:
-        for key in close:
-            words, exps, kept, won, failed = done[key]
-            got = wins(key, exps, kept, list(range(per, 2 * per)))
+        again = [(k, done[k][1], done[k][2], list(range(per, 2 * per))) for k in close]
+        for key, got in _map_wins(wins, again, say):
             if got is None:  # a draw of poses the cell cannot reach: the first round stands
                 continue
+            words, exps, _, won, failed = done[key]
             won = {h: won[h] + got[0][h] for h in won}
             out = [s for s in out if s.key != key]
             out.append(scored(key, words, exps, won, failed + got[1], 2 * per))

@@ -132,6 +132,24 @@ def cases(n: int, seed: int = 2026) -> list[tuple]:
 SEEDS = 2  # simulations per hypothesis and experiment in the suggestion (--seeds)
 
 
+def run_case_safe(case) -> dict:
+    """:func:`run_case`, or, when it raises, a row that counts the case as a miss and
+    holds the error (one failing case does not lose the pool's other rows)."""
+    import traceback
+
+    try:
+        return run_case(case)
+    except Exception as exc:  # a benchmark row, not a product path: record, go on
+        part_name, cell_file, names, _ = case
+        return {
+            "part": part_name,
+            "cell": cell_file.removesuffix(".toml"),
+            "hidden": list(names),
+            "error": f"{type(exc).__name__}: {exc}",
+            "traceback": traceback.format_exc(limit=6),
+        }
+
+
 def run_case(case) -> dict:
     from compensation.diagnose import Z_CRIT, RunPoints, diagnose, select_effects
     from compensation.diagnose.suggest import new_runs, separated, suggest
@@ -259,7 +277,7 @@ def main() -> None:
         pool = [pool[int(i)] for i in args.only.split(",")]
         args.update_docs = False
     with ProcessPoolExecutor(args.jobs) as ex:
-        rows = list(ex.map(run_case, pool))
+        rows = list(ex.map(run_case_safe, pool))
     wall = time.perf_counter() - t0
     for r in rows:
         print(json.dumps(r))
@@ -287,6 +305,13 @@ def main() -> None:
         f"hypothesis in the suggestion (load average "
         f"{os.getloadavg()[0]:.1f} at the end; `python -m tests.benchmarks.plan_pool`).",
     ]
+    failed = [r for r in rows if "error" in r]
+    if failed:  # counted as misses above; said, so that a crash is not read as a miss
+        lines.append("")
+        lines.append(
+            f"{len(failed)} case(s) stopped on an error (counted as misses): "
+            + "; ".join(f"{'+'.join(r['hidden'])} on {r['part']}: {r['error']}" for r in failed)
+        )
     from tests.benchmarks.readme import publish
 
     publish("plan_pool", "\n".join(lines), args.update_docs)
