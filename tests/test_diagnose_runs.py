@@ -88,6 +88,26 @@ def test_a_warm_cut_beside_a_cold_one_finds_the_drift_one_cut_takes_for_wear(dri
         assert v[1] <= 0.06 <= v[2], (p, v)
 
 
+def test_the_suggestion_scores_the_same_on_forked_processes(drift_runs, monkeypatch):
+    """Scored here or on two forked processes, every experiment gets the same wins (each
+    simulation has its own draws and seeds); the same cutter's plan carries what the
+    first cut's cutter cut."""
+    from compensation.diagnose.suggest import suggest
+
+    part, cell, program, model, _ = setup()
+    d = diagnose(part, cell, drift_runs[:1], model, dexels=DEXELS, cache={})
+    keys = ("same-cutter", "other-arm")
+    got = {}
+    for threads in ("1", "2"):
+        monkeypatch.setenv("ROBOMILL_THREADS", threads)
+        ranked = suggest(part, cell, drift_runs[:1], d, seeds=1, dexels=DEXELS, keys=keys)
+        got[threads] = {r.key: (r.p_right, r.by_hypothesis, r.tool_cut_mm) for r in ranked}
+    assert set(got["1"]) == set(keys)
+    assert got["1"] == got["2"]
+    L = program_cut_length(program, part)
+    assert got["1"]["same-cutter"][2] == pytest.approx(L) and got["1"]["other-arm"][2] == 0.0
+
+
 @pytest.mark.slow
 def test_diagnose_reads_a_manifest_and_refuses_one_of_another_part(tmp_path):
     plan = tmp_path / "plan.toml"
