@@ -88,6 +88,7 @@ def test_a_warm_cut_beside_a_cold_one_finds_the_drift_one_cut_takes_for_wear(dri
         assert v[1] <= 0.06 <= v[2], (p, v)
 
 
+@pytest.mark.slow
 def test_the_suggestion_scores_the_same_on_forked_processes(drift_runs, monkeypatch):
     """Scored here or on two forked processes, every experiment gets the same wins (each
     simulation has its own draws and seeds); the same cutter's plan carries what the
