@@ -25,7 +25,7 @@ import dataclasses
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 # One BLAS thread a worker, set before numpy starts its pool: the workers are the
@@ -276,11 +276,17 @@ def main() -> None:
     if args.only:
         pool = [pool[int(i)] for i in args.only.split(",")]
         args.update_docs = False
+    # Pairs first (they take four to ten times a single's time), so that the last case
+    # to finish is a short one; each row printed as it comes (a stopped run keeps them).
+    order = sorted(range(len(pool)), key=lambda i: -len(pool[i][2]))
+    rows: list = [None] * len(pool)
     with ProcessPoolExecutor(args.jobs) as ex:
-        rows = list(ex.map(run_case_safe, pool))
+        futures = {ex.submit(run_case_safe, pool[i]): i for i in order}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            rows[i] = fut.result()
+            print(json.dumps({"case": i, **rows[i]}), flush=True)
     wall = time.perf_counter() - t0
-    for r in rows:
-        print(json.dumps(r))
     singles = [r for r in rows if len(r["hidden"]) == 1]
     pairs = [r for r in rows if len(r["hidden"]) == 2]
 
