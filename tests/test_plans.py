@@ -152,6 +152,18 @@ def test_a_plan_goes_on_with_a_cutter_used_before(setup, tmp_path):
     assert "q.toml:5: tool_cut_mm: " in str(exc.value) and "new_tool = true" in str(exc.value)
 
 
+def test_the_suggested_same_cutter_plan_reads_back_with_the_length_cut(tmp_path):
+    from compensation.diagnose.suggest import Suggestion, catalogue, suggested_plan
+
+    words, exps = next((w, e) for k, w, e in catalogue() if k == "same-cutter")
+    best = Suggestion("same-cutter", words, exps, 1, 10.0, 0.8, {"ToolWear": 1.0}, 0.7, 0, 123.4)
+    p = tmp_path / "suggested_plan.toml"
+    p.write_text(suggested_plan(best))
+    plan = load_plan(p)
+    assert plan.tool_cut_mm == pytest.approx(123.4) and not plan.experiments[0].new_tool
+    assert plan.session == 1 and plan.experiments[0].name == "same-cutter"
+
+
 def test_the_arm_measured_with_the_tracker_is_forward_kinematics_of_the_true_arm(setup):
     part, cell, world = setup
     d = np.array([2e-4, -3e-4, 1e-4, 5e-4, -2e-4, 4e-4])
