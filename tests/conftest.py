@@ -87,7 +87,7 @@ def default_cut(tmp_path_factory):
 # does not start last (make passes --no-loadscope-reorder: xdist's own order is by test
 # count). Files not listed follow in collection order.
 FILE_SECONDS = {
-    "test_diagnose_runs.py": 55,  # the suggestion's end-to-end test: 45 s alone
+    "test_diagnose_runs.py": 130,  # the suggestion's end-to-end test: 89 s (2026-12-25)
     "test_acceptance_loop.py": 43,
     "test_browser.py": 32,
     "test_ilc_run.py": 32,
