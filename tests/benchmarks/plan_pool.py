@@ -273,8 +273,10 @@ def main() -> None:
     os.environ["ROBOMILL_POOL_SEEDS"] = str(args.seeds)
     t0 = time.perf_counter()
     pool = cases(args.cases)
+    index = list(range(len(pool)))  # each case's number in the pool, as the rows say
     if args.only:
-        pool = [pool[int(i)] for i in args.only.split(",")]
+        index = [int(i) for i in args.only.split(",")]
+        pool = [pool[i] for i in index]
         args.update_docs = False
     # Pairs first (they take four to ten times a single's time), so that the last case
     # to finish is a short one; each row printed as it comes (a stopped run keeps them).
@@ -285,7 +287,7 @@ def main() -> None:
         for fut in as_completed(futures):
             i = futures[fut]
             rows[i] = fut.result()
-            print(json.dumps({"case": i, **rows[i]}), flush=True)
+            print(json.dumps({"case": index[i], **rows[i]}), flush=True)
     wall = time.perf_counter() - t0
     singles = [r for r in rows if len(r["hidden"]) == 1]
     pairs = [r for r in rows if len(r["hidden"]) == 2]
