@@ -2,8 +2,9 @@
 it reaches the floor and an effect could hide behind the model.
 
 Each experiment of a catalogue (a denser datum scan, the datums probed again, lines along
-the tool axis, a cut after a warm-up with a new cutter, a cut in another arm configuration,
-the same cut again, the arm measured with the tracker at 30 poses) is simulated under each
+the tool axis, a cut after a warm-up with a new cutter, cuts with the arm turned 90 and 180
+degrees about the tool axis, the same cut again with a new cutter and with the last cut's,
+the arm measured with the tracker at 30 poses) is simulated under each
 hypothesis and diagnosed together with the runs already measured. The hypotheses: with a
 systematic residual, the competing candidates (the model with each added at its fitted
 parameters, drawn within their uncertainty); at the floor, "nothing more" (the model as
@@ -271,7 +272,7 @@ def draw_values(cand, cls, ref: np.ndarray, rng: np.random.Generator) -> dict[st
         ev, V = np.linalg.eigh(info)
         # A positive semi-definite matrix plus the prior's diagonal has no eigenvalue below
         # the prior's least; rounding can put one there (or below zero) when the fit's
-        # information is 1e12 times the prior's.
+        # information is some 1e16 times the prior's or more.
         ev = np.maximum(ev, prior.min())
         out[size] = v[size] + V @ (rng.standard_normal(ev.size) / np.sqrt(ev))
     return {n: float(x) for n, x in zip(names, np.clip(out, lo, hi), strict=True)}
