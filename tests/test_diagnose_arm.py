@@ -206,13 +206,21 @@ def test_a_measurement_of_the_arm_alone_is_refused(link_runs):
 def test_at_the_floor_the_suggestion_looks_behind_the_model():
     """Joint offsets of 0.035 to 0.056 mrad hidden on the blade leave its cut at the floor
     (the datum frame takes most of them up). The suggestion then weighs "nothing more"
-    against each candidate the cut cannot exclude: the arm at 30 poses shows the joint
-    offsets and cannot show runout or wear (they do not move the still arm), and raises
-    no false alarm; it ranks first (measured: 0.5 against 0.38 for the same cut again).
-    Run in the same world, the selection over cut and arm adds the joint offsets and
-    reaches the floor."""
+    against each candidate the cut cannot exclude, by the posterior stated there: the arm
+    at 30 poses shows the joint offsets in every simulation and cannot show runout or
+    wear (they do not move the still arm), and raises no false alarm; a cutter worn in on
+    scrap shows wear. Each score is the hits weighted by that posterior (recomputed
+    here). Run in the same world, the arm's poses let the selection over cut and arm add
+    the joint offsets and reach the floor."""
     from compensation.diagnose import select_effects
-    from compensation.diagnose.suggest import NOTHING, catalogue, new_runs, suggest
+    from compensation.diagnose.suggest import (
+        NOTHING,
+        catalogue,
+        floor_weights,
+        hypotheses,
+        new_runs,
+        suggest,
+    )
     from compensation.sim import simulate
 
     part, cell, program, model, _ = setup()
@@ -223,15 +231,22 @@ def test_at_the_floor_the_suggestion_looks_behind_the_model():
     d = diagnose(part, cell, runs, model, dexels=DEXELS, cache={})
     assert not d.systematic, d.verdict
     names = ["JointZeroOffsets", "SpindleRunout", "ToolWear"]
-    keys = ["again", "arm-poses"]
-    ranked = suggest(part, cell, runs, d, dexels=DEXELS, keys=keys, candidates=names)
-    best = ranked[0]
-    assert set(best.by_hypothesis) == {NOTHING, *names}
-    assert best.key == "arm-poses", [(s.key, s.p_right) for s in ranked]
-    hits = best.by_hypothesis
-    assert hits[NOTHING] == 1.0 and hits["JointZeroOffsets"] == 1.0
-    assert hits["SpindleRunout"] == 0.0 and hits["ToolWear"] == 0.0
-    exps = dict((k, e) for k, _, e in catalogue())["arm-poses"]
+    keys = ["again", "arm-poses", "worn-cutter"]
+    ranked = {
+        s.key: s for s in suggest(part, cell, runs, d, dexels=DEXELS, keys=keys, candidates=names)
+    }
+    assert set(ranked) == set(keys)
+    arm, worn = ranked["arm-poses"].by_hypothesis, ranked["worn-cutter"].by_hypothesis
+    assert set(arm) == {NOTHING, *names}
+    assert arm[NOTHING] == 1.0 and arm["JointZeroOffsets"] == 1.0
+    assert arm["SpindleRunout"] == 0.0 and arm["ToolWear"] == 0.0
+    assert worn["ToolWear"] == 1.0 and worn[NOTHING] == 1.0
+    floor, hyps = hypotheses(part, cell, runs, d, candidates=names, dexels=DEXELS, cache={})
+    w = dict(zip([h for h, _ in hyps], floor_weights(floor, hyps), strict=True))
+    assert sum(w.values()) == pytest.approx(1.0)
+    for s in ranked.values():
+        assert s.p_right == pytest.approx(sum(w[h] * hit for h, hit in s.by_hypothesis.items()))
+    exps = {k: e for k, _, e, _ in catalogue()}["arm-poses"]
     runs += new_runs(part, cell, world, exps, session=1)
     sel = select_effects(part, cell, runs, model, dexels=DEXELS)
     assert sel.added == ("JointZeroOffsets",) and not sel.steps[-1].systematic

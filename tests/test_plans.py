@@ -155,7 +155,7 @@ def test_a_plan_goes_on_with_a_cutter_used_before(setup, tmp_path):
 def test_the_suggested_same_cutter_plan_reads_back_with_the_length_cut(tmp_path):
     from compensation.diagnose.suggest import Suggestion, catalogue, suggested_plan
 
-    words, exps = next((w, e) for k, w, e in catalogue() if k == "same-cutter")
+    words, exps = next((w, e) for k, w, e, _ in catalogue() if k == "same-cutter")
     best = Suggestion("same-cutter", words, exps, 1, 10.0, 0.8, {"ToolWear": 1.0}, 0.7, 0, 123.4)
     p = tmp_path / "suggested_plan.toml"
     p.write_text(suggested_plan(best))

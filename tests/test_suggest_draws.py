@@ -84,3 +84,30 @@ def test_a_fit_far_sharper_than_its_prior_draws_finite_values():
     )
     assert np.isfinite(draws).all()
     assert np.abs(draws).max() < 1e-3  # about as large as the effect seen, not the bounds
+
+
+def test_a_fit_inside_its_noise_is_drawn_as_large_as_the_data_cannot_exclude():
+    # Wear behind a model at its floor: fitted at 1e-10 mm/m where the data see the rate
+    # to a standard deviation of 0.17 (information 35). Drawn about the fit's own size it
+    # would be no wear at all; the prior is the 95 % half-width the data leave, 1.96 *
+    # 0.17, so the draw is normal of precision 35 + 35 / 1.96^2, reflected at the bound 0
+    # (a hypothesis of wear present: clipped, half the draws would be no wear).
+    from compensation.effects import ToolWear
+
+    n, s2, info = 200, 1.0, 35.0
+    J = np.full((n, 1), np.sqrt(info / n))
+    lo, hi = ToolWear().bounds
+    C = parameter_covariance(J, s2, lo, hi)
+    sd = float(np.sqrt(C[0, 0]))
+    cand = SimpleNamespace(
+        params={"rate": (1e-10, 0.0, 1e-10 + 1.96 * sd)},
+        covariance=tuple(map(tuple, C)),
+        settings={},
+    )
+    rng = np.random.default_rng(11)
+    draws = np.array([draw_values(cand, ToolWear, np.zeros(1), rng)["rate"] for _ in range(4000)])
+    sigma = 1.0 / np.sqrt(info + info / 1.96**2)
+    assert np.all(draws > 0.0)
+    # The half-normal's mean sigma sqrt(2 / pi) = 0.120 mm/m and its spread.
+    assert np.mean(draws) == pytest.approx(sigma * np.sqrt(2 / np.pi), rel=0.04)
+    assert np.std(draws) == pytest.approx(sigma * np.sqrt(1 - 2 / np.pi), rel=0.05)

@@ -1,17 +1,18 @@
 """What to measure next when a diagnosis cannot tell its best candidates apart, or when
 it reaches the floor and an effect could hide behind the model.
 
-Each experiment of a catalogue (a denser datum scan, the datums probed again, lines along
-the tool axis, a cut after a warm-up with a new cutter, cuts with the arm turned 90 and 180
-degrees about the tool axis, the same cut again with a new cutter and with the last cut's,
-the arm measured with the tracker at 30 poses) is simulated under each
-hypothesis and diagnosed together with the runs already measured. The hypotheses: with a
-systematic residual, the competing candidates (the model with each added at its fitted
-parameters, drawn within their uncertainty); at the floor, "nothing more" (the model as
-fitted) and each candidate the measurement cannot exclude (added at values drawn within
-its interval there: what could hide behind the model). The score is the expected
-probability that the right hypothesis then ranks first, the hypotheses weighted equally,
-per cost; the best is the cheapest of those about as likely to decide as the best. Units:
+Each experiment of a catalogue (a denser datum scan, the datums probed again, lines
+along the tool axis, a cut after a warm-up with a new cutter, cuts with the arm turned
+90 and 180 degrees about the tool axis, the same cut again with a new cutter, with the
+last cut's and with a new one worn in on scrap, the arm measured with the tracker at 30
+poses) is simulated under each hypothesis and diagnosed together with the runs already
+measured. The hypotheses: with a systematic residual, the competing candidates (the
+model with each added at its fitted parameters, drawn within their uncertainty); at the
+floor, "nothing more" (the model as fitted) and each candidate the measurement cannot
+exclude (added at values drawn within its interval there: what could hide behind the
+model). The score is the expected probability that the right hypothesis then ranks
+first, the hypotheses weighted equally (at the floor by the posterior stated there), per
+cost; the best is the cheapest of those about as likely to decide as the best. Units:
 mm, s; costs in blanks and minutes of probing. The method: docs/methods/diagnosis.md,
 "Suggesting the next experiment".
 """
@@ -48,6 +49,7 @@ __all__ = [
     "catalogue",
     "competing",
     "draw_values",
+    "floor_weights",
     "hypotheses",
     "new_runs",
     "separated",
@@ -68,6 +70,9 @@ GRID, DATUMS = (25, 7), 48
 # collisions are not checked) and a reflector off the tool's axis and behind its tip,
 # where a nest on the spindle housing sits (tool frame, mm): free choices, in the plan.
 ARM_POSES, ARM_SPREAD, ARM_REFLECTOR = 30, 45.0, (0.0, 80.0, -150.0)
+# The passes of the cut that wear a new cutter in on scrap before ``worn-cutter``'s cut: a
+# free choice (ten of the sample parts' cuts are 0.6 to 0.7 m, minutes of cutting).
+WEAR_IN_PASSES = 10
 
 
 @dataclass(frozen=True)
@@ -104,41 +109,62 @@ class Suggestion:
         }
 
 
-def catalogue(grid=GRID, datums=DATUMS) -> list[tuple[str, str, tuple[Experiment, ...]]]:
-    """(key, words, experiments) of the experiments the suggestion tries, each in a session
-    of its own: cuts of a new blank with a new cutter (``same-cutter``: the last cut's),
-    probed on ``grid`` (n_u, n_v) and ``datums`` points a datum plane unless the
-    experiment changes it, and the arm measured at poses."""
+def catalogue(
+    grid=GRID, datums=DATUMS, used_mm: float = 0.0, pass_mm: float = 0.0
+) -> list[tuple[str, str, tuple[Experiment, ...], float]]:
+    """(key, words, experiments, tool_cut_mm) of the experiments the suggestion tries,
+    each in a session of its own: cuts of a new blank with a new cutter, probed on
+    ``grid`` (n_u, n_v) and ``datums`` points a datum plane unless the experiment changes
+    it, and the arm measured at poses. Two keep a used cutter, ``tool_cut_mm`` (mm) what it
+    had cut before: ``same-cutter`` the last cut's, ``used_mm``; ``worn-cutter`` a new one
+    worn in on scrap by :data:`WEAR_IN_PASSES` passes of the cut first, ``pass_mm`` mm
+    each (its path's cut length); 0 for the others."""
     base = Experiment("next", "cut", new_tool=True, n_u=grid[0], n_v=grid[1], datum_points=datums)
+    kept = replace(base, new_tool=False)
+    worn = WEAR_IN_PASSES * float(pass_mm)
     return [
-        ("again", "the same cut on a new blank", (base,)),
+        ("again", "the same cut on a new blank", (base,), 0.0),
         # Wear shows as its growth over one cut, which the datum frame and a constant
         # radius error partly take up; the cutter that made the first cut starts the next
         # already worn by what it cut, an offset that only wear explains.
         (
             "same-cutter",
             "the same cut on a new blank with the cutter of the last cut",
-            (replace(base, new_tool=False),),
+            (kept,),
+            float(used_mm),
+        ),
+        # The offset grows with the length cut before: a rate that one cut sees at about
+        # the floor shows at WEAR_IN_PASSES times it (docs/methods/diagnosis.md, "Wear").
+        (
+            "worn-cutter",
+            f"the same cut on a new blank with a new cutter worn in first by {WEAR_IN_PASSES} "
+            f"passes of it on scrap ({worn:.0f} mm cut)",
+            (kept,),
+            worn,
         ),
         (
             "dense-datums",
             f"a cut with the datum faces scanned densely ({4 * datums} points a face)",
             (replace(base, datum_points=4 * datums),),
+            0.0,
         ),
         (
             "datums-again",
             "a cut with the datums probed again after the surface",
             (replace(base, datums_again=True),),
+            0.0,
         ),
         (
             "axis-lines",
             "a cut probed along the tool axis as well (5 lines of 15 points)",
             (replace(base, axis_lines=5, axis_points=15),),
+            0.0,
         ),
         (
             "warm",
             "a cut after a 60 s warm-up of the spindle and arm",
             (replace(base, warm_s=60.0),),
+            0.0,
         ),
         # A spinning cutter is round, so the arm may turn freely about its axis; errors
         # fixed in the tool frame (its calibration, a tilt, a drift's offset) turn with it,
@@ -152,11 +178,13 @@ def catalogue(grid=GRID, datums=DATUMS) -> list[tuple[str, str, tuple[Experiment
             "other-arm",
             "a cut with the arm turned 90 degrees about the tool axis",
             (replace(base, phi_deg=90.0),),
+            0.0,
         ),
         (
             "reversed-arm",
             "a cut with the arm turned 180 degrees about the tool axis",
             (replace(base, phi_deg=180.0),),
+            0.0,
         ),
         (
             "arm-poses",
@@ -171,6 +199,7 @@ def catalogue(grid=GRID, datums=DATUMS) -> list[tuple[str, str, tuple[Experiment
                     reflector_mm=ARM_REFLECTOR,
                 ),
             ),
+            0.0,
         ),
     ]
 
@@ -228,6 +257,14 @@ def hypotheses(part, cell, runs, d: Diagnosis, *, candidates=None, dexels=(100, 
     return floor, [(NOTHING, None)] + [(c.name, c) for c in floor.candidates]
 
 
+def floor_weights(floor: Diagnosis, hyps) -> np.ndarray:
+    """(H,) the posterior probabilities the floor's ranking ``floor`` states for the
+    hypotheses ``hyps`` (:data:`NOTHING` first, then its candidates), normalised."""
+    p = [floor.probability_model] + [c.probability for _, c in hyps[1:]]
+    p = np.nan_to_num(np.asarray(p, float), nan=0.0)
+    return p / p.sum() if p.sum() > 0 else np.full(len(hyps), 1.0 / len(hyps))
+
+
 def _hypothesis_model(d: Diagnosis, cand, rng: np.random.Generator):
     """The user's model at its fitted values with candidate ``cand`` added at values drawn
     about its fit (:func:`draw_values`); ``cand`` None: the fitted model alone."""
@@ -241,17 +278,19 @@ def _hypothesis_model(d: Diagnosis, cand, rng: np.random.Generator):
 
 
 def draw_values(cand, cls, ref: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
-    """{param: value} of effect class ``cls`` drawn about candidate ``cand``'s fit, in its
-    bounds. The size parameters (all but scales such as a time constant) jointly: normal
-    with the information of the fit (``cand.covariance`` less its uniform bounds prior)
-    and a prior as large as the effect seen (each parameter's standard deviation the
-    fitted change from ``ref`` (p,), the defaults, as RMS over the size parameters in units
-    of their bounds' widths, times its width): a direction the measurement cannot see is
-    drawn about as large as the directions it sees, and the runs' own signature stays
-    within their noise (docs/methods/diagnosis.md, "Suggesting the next experiment"). A
-    scale parameter, and every parameter of a candidate without a
-    covariance or fitted at its defaults: normal, the 95 % half-width / 1.96 as standard
-    deviation."""
+    """{param: value} of effect class ``cls`` drawn about candidate ``cand``'s fit,
+    reflected into its bounds. The size parameters (all but scales such as a time
+    constant) jointly: normal with the information of the fit (``cand.covariance``
+    less its uniform bounds prior) and a prior as large as the effect seen (each
+    parameter's standard deviation the fitted change from ``ref`` (p,), the
+    defaults, as RMS over the size parameters in units of their bounds' widths,
+    times its width): a direction the measurement cannot see is drawn about as large
+    as the directions it sees, and the runs' own signature stays within their noise
+    (docs/methods/diagnosis.md, "Suggesting the next experiment"); a fit inside its
+    noise, at least as large as the data's 95 % half-width along the direction they
+    see best (what they cannot exclude behind a model at its floor). A scale
+    parameter, and every parameter of a candidate without a covariance or fitted at
+    its defaults: normal, the 95 % half-width / 1.96 as standard deviation."""
     names = [p.name for p in cls.params]
     lo = np.array([p.bounds[0] for p in cls.params], float)
     hi = np.array([p.bounds[1] for p in cls.params], float)
@@ -267,6 +306,12 @@ def draw_values(cand, cls, ref: np.ndarray, rng: np.random.Generator) -> dict[st
         w = width[size]
         info = np.linalg.pinv(C[np.ix_(size, size)]) - np.diag(prior_precision(lo, hi)[size])
         ev, V = np.linalg.eigh(0.5 * (info + info.T))
+        # A fit inside its noise (wear at 1e-10 mm/m, interval [0, 0.22], at a floor) is no
+        # size to draw about: then the prior is what the data cannot exclude along the
+        # direction they see best, its 95 % half-width (in units of the widths).
+        seen = float(np.linalg.eigvalsh(0.5 * (info + info.T) * np.outer(w, w)).max())
+        if seen > 0:
+            tau = max(tau, 1.96 / np.sqrt(seen))
         prior = 1.0 / (tau * w) ** 2
         info = (V * np.clip(ev, 0.0, None)) @ V.T + np.diag(prior)
         ev, V = np.linalg.eigh(info)
@@ -275,6 +320,10 @@ def draw_values(cand, cls, ref: np.ndarray, rng: np.random.Generator) -> dict[st
         # information is some 1e16 times the prior's or more.
         ev = np.maximum(ev, prior.min())
         out[size] = v[size] + V @ (rng.standard_normal(ev.size) / np.sqrt(ev))
+    # Reflected into the bounds, not clipped: the hypothesis is of the effect present, and
+    # a wear rate drawn below 0 piled on the bound would be "nothing more" again.
+    out = np.where(np.isfinite(lo), lo + np.abs(out - lo), out)
+    out = np.where(np.isfinite(hi), hi - np.abs(hi - out), out)
     return {n: float(x) for n, x in zip(names, np.clip(out, lo, hi), strict=True)}
 
 
@@ -408,11 +457,18 @@ def suggest(
     if len(hyps) < 2:
         return []
     names = [h for h, c in hyps if c is not None]
-    # Equal weights over the hypotheses the data cannot exclude: the BIC posteriors are
-    # overconfident at the top (docs/methods/diagnosis.md, "Probabilities"), and telling
-    # the competitors apart is the point. The simulations a hypothesis: the budget of
-    # COMPETING hypotheses spread over more (the floor's), so the cost stays bounded.
+    # Equal weights over the competing candidates the data cannot exclude: the BIC
+    # posteriors are overconfident at the top (docs/methods/diagnosis.md, "Probabilities"),
+    # and telling the competitors apart is the point. At the floor the posterior stated
+    # there: of nine candidates behind a model, one may fit some of what is left (wear at
+    # 0.21 beside "nothing more" at 0.51) and most nothing (six below 0.01); weighted
+    # equally, the arm's poses, which would see three calibration errors none of which
+    # the data hint at, outscored the worn cutter that would see the wear. The simulations
+    # a hypothesis: the budget of COMPETING hypotheses spread over more (the floor's), so
+    # the cost stays bounded.
     weights = np.full(len(hyps), 1.0 / len(hyps))
+    if hyps[0][1] is None:
+        weights = floor_weights(base, hyps)
     per = max(1, seeds * COMPETING // len(hyps)) if len(hyps) > COMPETING else seeds
     radius = runs[0].points.probe_radius
     sigma_w = float(d.noise.get("white_sigma_mm", d.floor))
@@ -421,6 +477,9 @@ def suggest(
     stated = [r.measurement.stated_sigma() for r in runs if r.arm]
     arm = next((s for s in stated if s is not None), None)
     used = cutter_used(part, runs)
+    cuts_run = [r.program for r in runs if not r.arm and r.program is not None]
+    entries = catalogue(used_mm=used, pass_mm=program_cut_length(cuts_run[-1], part))
+    cut_before = {k: mm for k, _, _, mm in entries}
 
     def wins(key, exps, kept, sims, tell=say) -> tuple[dict, int] | None:
         """({hypothesis: simulations ranking it right}, failed) of experiment ``exps``
@@ -438,7 +497,13 @@ def suggest(
                 world = _world(part, cell, model_h, sigma_w, radius, seed % (2**31), arm)
                 try:
                     new = new_runs(
-                        part, cell, world, exps, session=1 + s, setups=kept, tool_cut_mm=used
+                        part,
+                        cell,
+                        world,
+                        exps,
+                        session=1 + s,
+                        setups=kept,
+                        tool_cut_mm=cut_before[key],
                     )
                 except IKError:  # an arm configuration the cell cannot reach
                     return None
@@ -476,13 +541,14 @@ def suggest(
         )
         arm_s = sum(e.poses * e.dwell_s for e in exps if e.kind == "arm")
         minutes = (n_points * dt + arm_s) / 60.0
-        blanks = len(cuts)
+        # The wear-in's scrap counted as a blank (its minutes of cutting are not counted).
+        blanks = len(cuts) + (key == "worn-cutter")
         cost = blanks + minutes / BLANK_MINUTES
-        kept_mm = used if keeps_cutter(exps) else 0.0
+        kept_mm = cut_before[key] if keeps_cutter(exps) else 0.0
         return Suggestion(key, words, exps, blanks, minutes, p, hits, p / cost, failed, kept_mm)
 
     done = {}  # key: (words, experiments, setups kept, wins, failed)
-    first = [(k, w, e) for k, w, e in catalogue() if keys is None or k in keys]
+    first = [(k, w, e) for k, w, e, _ in entries if keys is None or k in keys]
     kept = {k: [] for k, _, _ in first}
     for key, got in _map_wins(wins, [(k, e, kept[k], list(range(per))) for k, _, e in first], say):
         if got is not None:  # else not feasible in this cell
@@ -490,11 +556,13 @@ def suggest(
             done[key] = (words, exps, kept[key], *got)
     out = [scored(k, w, e, won, f, per) for k, (w, e, _, won, f) in done.items()]
     # The cheapest of those about as likely to decide as the best: within one simulation
-    # of it (the scores' resolution: a tenth of the score at two simulations for each of
-    # five hypotheses), those are simulated as often again, and of them the cheapest of
+    # of it (the scores' resolution, a candidate's largest weight a simulation: a tenth of
+    # the score at two simulations for each of five hypotheses equally weighted; "nothing
+    # more" is right in nearly every simulation of every experiment), those are
+    # simulated as often again, and of them the cheapest of
     # the best at that resolution. A cheap experiment that decides less often is no
     # bargain when the question stays open after it.
-    step = 1.0 / (per * len(hyps))
+    step = max(w for (_, c), w in zip(hyps, weights, strict=True) if c is not None) / per
     best = max((s.p_right for s in out), default=0.0)
     close = [s.key for s in out if s.p_right >= best - step - 1e-9]
     if len(close) > 1:
@@ -539,7 +607,8 @@ def suggested_plan(best: Suggestion, session: int = 1) -> str:
         f"Suggested by robomill diagnose: {why_open}. "
         f"{best.words[0].upper() + best.words[1:]}: in simulation the right one then ranks "
         f"first with probability {best.p_right:.2f} "
-        f"({best.blanks} blank, {best.probing_min:.0f} min of probing). Run it "
+        f"({best.blanks} blank{'s' if best.blanks > 1 else ''}, "
+        f"{best.probing_min:.0f} min of probing). Run it "
         "(robomill simulate --plan, or on the cell), then diagnose "
         "the measurements together: robomill diagnose OLD NEW/measurement.toml ..."
     )
