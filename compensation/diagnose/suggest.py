@@ -71,7 +71,7 @@ GRID, DATUMS = (25, 7), 48
 # where a nest on the spindle housing sits (tool frame, mm): free choices, in the plan.
 ARM_POSES, ARM_SPREAD, ARM_REFLECTOR = 30, 45.0, (0.0, 80.0, -150.0)
 # The passes of the cut that wear a new cutter in on scrap before ``worn-cutter``'s cut: a
-# free choice (ten of the sample parts' cuts are 0.6 to 0.7 m, minutes of cutting).
+# free choice (ten of the blade's and the cylinder section's cuts are 0.58 and 0.71 m).
 WEAR_IN_PASSES = 10
 
 
@@ -353,13 +353,17 @@ def keeps_cutter(exps) -> bool:
     return first is not None and not first.new_tool
 
 
+def last_cut(runs):
+    """The last cut of ``runs`` (:class:`RunPoints`) with its program, or None."""
+    return next((r for r in reversed(runs) if not r.arm and r.program is not None), None)
+
+
 def cutter_used(part, runs) -> float:
     """The length (mm) the cutter of the last cut of ``runs`` (:class:`RunPoints` with
     their programs) has cut after it: what it had cut before (its history) and that cut."""
-    cuts = [r for r in runs if not r.arm and r.program is not None]
-    if not cuts:
+    last = last_cut(runs)
+    if last is None:
         return 0.0
-    last = cuts[-1]
     before = 0.0 if last.history is None else last.history.cut_length
     return before + program_cut_length(last.program, part)
 
@@ -477,8 +481,7 @@ def suggest(
     stated = [r.measurement.stated_sigma() for r in runs if r.arm]
     arm = next((s for s in stated if s is not None), None)
     used = cutter_used(part, runs)
-    cuts_run = [r.program for r in runs if not r.arm and r.program is not None]
-    entries = catalogue(used_mm=used, pass_mm=program_cut_length(cuts_run[-1], part))
+    entries = catalogue(used_mm=used, pass_mm=program_cut_length(last_cut(runs).program, part))
     cut_before = {k: mm for k, _, _, mm in entries}
 
     def wins(key, exps, kept, sims, tell=say) -> tuple[dict, int] | None:
@@ -544,8 +547,9 @@ def suggest(
         # The wear-in's scrap counted as a blank (its minutes of cutting are not counted).
         blanks = len(cuts) + (key == "worn-cutter")
         cost = blanks + minutes / BLANK_MINUTES
-        kept_mm = cut_before[key] if keeps_cutter(exps) else 0.0
-        return Suggestion(key, words, exps, blanks, minutes, p, hits, p / cost, failed, kept_mm)
+        return Suggestion(
+            key, words, exps, blanks, minutes, p, hits, p / cost, failed, cut_before[key]
+        )
 
     done = {}  # key: (words, experiments, setups kept, wins, failed)
     first = [(k, w, e) for k, w, e, _ in entries if keys is None or k in keys]
