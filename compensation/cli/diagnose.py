@@ -142,7 +142,8 @@ def diagnose(
         click.echo("after the added effect(s):")
         print_diagnosis(last)
     if suggest:
-        files += _suggestions(part, cell, points, last, out_dir, grid, cand)
+        rivals = refit.rivals if refit else None
+        files += _suggestions(part, cell, points, last, out_dir, grid, cand, rivals)
     elif last.candidates:
         from compensation.diagnose.suggest import competing, separated
 
@@ -156,9 +157,10 @@ def diagnose(
         click.echo(f"  wrote           {shown(f)}")
 
 
-def _suggestions(part, cell, points, d, out_dir, dexels, candidates) -> list[Path]:
+def _suggestions(part, cell, points, d, out_dir, dexels, candidates, rivals=None) -> list[Path]:
     """Score the next experiments for diagnosis ``d`` (the competing candidates, or at
-    the floor what could hide behind the model), print them and write suggestions.json
+    the floor what could hide behind the model, and ``rivals`` in their effects' places),
+    print them and write suggestions.json
     and the best as suggested_plan.toml (none when the first candidate stands alone)."""
     import json
 
@@ -190,7 +192,14 @@ def _suggestions(part, cell, points, d, out_dir, dexels, candidates) -> list[Pat
                 bar.update(1)
 
         ranked = suggest(
-            part, cell, points, d, dexels=dexels, candidates=candidates, progress=progress
+            part,
+            cell,
+            points,
+            d,
+            dexels=dexels,
+            candidates=candidates,
+            rivals=rivals,
+            progress=progress,
         )
     hyps = list(ranked[0].by_hypothesis) if ranked else [c.name for c in competing(d)]
     others = ", ".join(h for h in hyps if h != NOTHING)

@@ -3,7 +3,7 @@ full re-simulation (how the error falls step by step)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from compensation.diagnose.candidates import CHECK_BIC
 from compensation.diagnose.core import Diagnosis, diagnose
@@ -36,10 +36,13 @@ SELECT_EVIDENCE = 0.9
 class Refit:
     """Diagnoses of the model and of the model after each step, in order; ``added`` names
     each step: the effect it added (add and refit, a selection's forward step) or "drop
-    NAME" (a selection's backward step)."""
+    NAME" (a selection's backward step); ``rivals`` {effect of the last model added on the
+    way: the rivals (:func:`swap_rivals`) where it was proposed, not in the model}: what
+    could stand in its place (the suggestion's hypotheses at the floor)."""
 
     steps: tuple[Diagnosis, ...]
     added: tuple[str, ...]
+    rivals: dict = field(default_factory=dict)
 
     def table(self) -> list[dict]:
         """One row a step: the model's name, the step ("" first: the effect added, or "drop
@@ -71,7 +74,21 @@ def add_and_refit(part, cell, points, model: Model, add, **kw) -> Refit:
         current = current.with_effect(name, settings=steps[-1].settings_for(name))
         start = steps[-1].start_for(name)
         steps.append(diagnose(part, cell, points, current, start=start, **common))
-    return Refit(tuple(steps), tuple(add))
+    return Refit(tuple(steps), tuple(add), _rivals(current, dict(zip(add, steps, strict=False))))
+
+
+def _rivals(model: Model, proposed_at: dict, dropped=()) -> dict[str, tuple[str, ...]]:
+    """{effect of ``model`` in ``proposed_at``: its :func:`swap_rivals` in the diagnosis
+    that proposed it, less the effects in the model and ``dropped``} (those with any)."""
+    out = {}
+    for name, where in proposed_at.items():
+        if name in model.effects:
+            rs = [
+                r for r in swap_rivals(where, name) if r not in model.effects and r not in dropped
+            ]
+            if rs:
+                out[name] = tuple(rs)
+    return out
 
 
 def _prepared(part, cell, points, kw: dict):
@@ -106,17 +123,21 @@ def select_effects(part, cell, points, model: Model, *, max_steps: int = SELECT_
     :func:`add_and_refit`); after each addition, drop any effect added earlier whose
     removal does not raise the model's BIC (the data do not need it once the new one is
     in). When nothing more is proposed, each added effect is tried against its rivals
-    where it was proposed (:func:`swap_rivals`): a rival that in its place lowers the BIC
-    is added and the effect dropped, and the forward steps go on from there. Stops at the
-    floor, when nothing is proposed and no swap helps, when the proposal was dropped
-    before, or after ``max_steps`` additions. Returns the path as a :class:`Refit`
-    (``added``: "NAME" or "drop NAME" per step)."""
+    (:func:`swap_rivals`) where it was proposed and in the ranking of the model without
+    it (the effects added since may have taken up what it stood for): a rival that in its
+    place lowers the BIC the most is added, the effect dropped and the backward check
+    made again, and the steps go on from there. Stops at the floor, when nothing is
+    proposed and no swap helps, when the proposal was dropped before, or after
+    ``max_steps`` additions (and as many swaps). Returns the path as a :class:`Refit`
+    (``added``: "NAME" or "drop NAME" per step; ``rivals`` from both rankings)."""
     points, common = _prepared(part, cell, points, kw)
     steps = [diagnose(part, cell, points, model, **common)]
     actions: list[str] = []
     current, added, dropped = model, [], set()
     proposed_at: dict[str, Diagnosis] = {}  # the diagnosis that proposed each added effect
+    without: dict[str, Diagnosis] = {}  # the last ranking of the model without each
     quick = {**common, "candidates": [], "check_top": False}  # the model's fit alone
+    ranking = {**common, "check_top": False, "rank_all": True}  # the linearised ranking
 
     def add(name: str, last: Diagnosis, start=None) -> None:
         nonlocal current
@@ -135,31 +156,42 @@ def select_effects(part, cell, points, model: Model, *, max_steps: int = SELECT_
         steps.append(diagnose(part, cell, points, current, start=start, **common))
         actions.append(f"drop {earlier}")
 
+    def backward() -> None:
+        for earlier in added[:-1]:
+            start = _fitted_start(steps[-1], exclude=earlier)
+            less = current.without_effect(earlier)
+            if diagnose(part, cell, points, less, start=start, **quick).bic <= steps[-1].bic:
+                drop(earlier, start)
+
     swaps = 0
     while len(added) < max_steps:
         last = steps[-1]
         name = proposal(last)
         if name is not None and name not in dropped:
             add(name, last)
-            for earlier in added[:-1]:
-                start = _fitted_start(steps[-1], exclude=earlier)
-                without = current.without_effect(earlier)
-                if diagnose(part, cell, points, without, start=start, **quick).bic <= steps[-1].bic:
-                    drop(earlier, start)
+            backward()
             continue
         # Nothing more to add: would a rival do better in an added effect's place?
-        swap = None
-        if swaps < max_steps:
-            swap = _best_swap(part, cell, points, last, (added, proposed_at, dropped), quick)
+        if swaps >= max_steps:
+            break
+        for earlier in added:
+            start = _fitted_start(last, exclude=earlier)
+            less = current.without_effect(earlier)
+            without[earlier] = diagnose(part, cell, points, less, start=start, **ranking)
+        swap = _best_swap(part, cell, points, last, (added, proposed_at, dropped, without), quick)
         if swap is None:
             break
         swaps += 1
         earlier, rival = swap
-        where = proposed_at[earlier]
+        where = without[earlier]
         start = {**_fitted_start(steps[-1], exclude=earlier), **(where.start_for(rival) or {})}
         add(rival, where, start)
         drop(earlier, _fitted_start(steps[-1], exclude=earlier))
-    return Refit(tuple(steps), tuple(actions))
+        backward()
+    rivals = _rivals(current, proposed_at, dropped)
+    for name, rs in _rivals(current, without, dropped).items():
+        rivals[name] = tuple(dict.fromkeys([*rivals.get(name, ()), *rs]))
+    return Refit(tuple(steps), tuple(actions), rivals)
 
 
 SWAP_RIVALS = 3  # rivals tried in an added effect's place at most
@@ -182,14 +214,17 @@ def swap_rivals(d: Diagnosis, name: str, most: int = SWAP_RIVALS) -> list[str]:
 def _best_swap(part, cell, points, last: Diagnosis, path, quick):
     """(effect, rival) whose swap lowers the BIC of ``last`` (the current model's
     diagnosis) the most; ``path`` = (the added effects, {effect: the diagnosis that proposed
-    it}, the dropped effects); each rival refitted from the model's fit less the effect and
-    from its own fit where the effect was proposed; None when none does."""
-    added, proposed_at, dropped = path
+    it}, the dropped effects, {effect: the ranking of the model without it}); the rivals
+    those of either ranking, each refitted from the model's fit less the effect and from
+    its own fit in the model without it; None when none does."""
+    added, proposed_at, dropped, without = path
     current = last.model
     tries = [
         (earlier, rival)
         for earlier in added
-        for rival in swap_rivals(proposed_at[earlier], earlier)
+        for rival in dict.fromkeys(
+            [*swap_rivals(proposed_at[earlier], earlier), *swap_rivals(without[earlier], earlier)]
+        )
         if rival not in current.effects and rival not in dropped
     ]
     if not tries:
@@ -198,7 +233,7 @@ def _best_swap(part, cell, points, last: Diagnosis, path, quick):
     again = diagnose(part, cell, points, current, start=_fitted_start(last, exclude=""), **quick)
     best, best_bic = None, min(last.bic, again.bic)
     for earlier, rival in tries:
-        where = proposed_at[earlier]
+        where = without[earlier]
         model = current.without_effect(earlier).with_effect(
             rival, settings=where.settings_for(rival)
         )

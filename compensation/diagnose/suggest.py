@@ -46,6 +46,7 @@ __all__ = [
     "NOTHING",
     "SEPARATED_P",
     "Suggestion",
+    "Swap",
     "catalogue",
     "competing",
     "draw_values",
@@ -233,12 +234,34 @@ def separated(d: Diagnosis) -> bool:
     return len(comp) <= 1 and (not comp or comp[0].probability >= SEPARATED_P)
 
 
-def hypotheses(part, cell, runs, d: Diagnosis, *, candidates=None, dexels=(100, 15), cache=None):
-    """(the diagnosis the hypotheses are drawn from, [(name, candidate or None)]) for the
-    suggestion after diagnosis ``d`` of ``runs``: with a systematic residual its competing
-    candidates (none when the first stands alone); at the floor, :data:`NOTHING` (None)
-    and every candidate (``candidates``: names, default all the model lacks) fitted to the
-    residual there, best BIC first: what the measurement cannot exclude behind the model."""
+@dataclass(frozen=True, eq=False)
+class Swap:
+    """The hypothesis, at the floor, that ``rival`` stands where the model has ``effect``:
+    ``base`` the diagnosis of the model without ``effect`` with both as candidates (the
+    rival's fit there is what is drawn), ``ratio`` the rival's posterior over the effect's
+    there."""
+
+    effect: str
+    rival: object  # the rival's Candidate in ``base``
+    base: Diagnosis
+    ratio: float
+
+    @property
+    def name(self) -> str:
+        return f"{self.rival.name} in place of {self.effect}"
+
+
+def hypotheses(
+    part, cell, runs, d: Diagnosis, *, candidates=None, dexels=(100, 15), cache=None, rivals=None
+):
+    """(the diagnosis the hypotheses are drawn from, [(name, candidate, a :class:`Swap`
+    or None)]) for the suggestion after diagnosis ``d`` of ``runs``: with a systematic
+    residual its competing candidates (none when the first stands alone); at the floor,
+    :data:`NOTHING` (None) and every candidate (``candidates``: names, default all the
+    model lacks) fitted to the residual there, best BIC first: what the measurement cannot
+    exclude behind the model; then, for each effect of ``rivals`` {effect of the model:
+    rival names} (a selection's :attr:`Refit.rivals`), each rival in its place (a
+    :class:`Swap`): a wrong effect selected leaves the residual at the floor too."""
     if d.systematic:
         return d, [] if separated(d) else [(c.name, c) for c in competing(d)]
     start = {tuple(k.split(".", 1)): v[0] for k, v in d.fitted.items()}
@@ -254,20 +277,55 @@ def hypotheses(part, cell, runs, d: Diagnosis, *, candidates=None, dexels=(100, 
         cache=cache,
         start=start or None,
     )
-    return floor, [(NOTHING, None)] + [(c.name, c) for c in floor.candidates]
+    out = [(NOTHING, None)] + [(c.name, c) for c in floor.candidates]
+    for effect, names in (rivals or {}).items():
+        if effect not in d.model.effects:
+            continue
+        without = d.model.without_effect(effect)
+        base = diagnose(
+            part,
+            cell,
+            runs,
+            without,
+            candidates=[effect, *names],
+            check_top=False,
+            rank_all=True,
+            dexels=dexels,
+            cache=cache,
+            start={k: v for k, v in start.items() if k[0] != effect} or None,
+        )
+        own = next((c for c in base.candidates if c.name == effect), None)
+        for c in base.candidates:
+            if c.name in names and own is not None and own.probability > 0:
+                sw = Swap(effect, c, base, float(c.probability / own.probability))
+                out.append((sw.name, sw))
+    return floor, out
 
 
 def floor_weights(floor: Diagnosis, hyps) -> np.ndarray:
     """(H,) the posterior probabilities the floor's ranking ``floor`` states for the
-    hypotheses ``hyps`` (:data:`NOTHING` first, then its candidates), normalised."""
-    p = [floor.probability_model] + [c.probability for _, c in hyps[1:]]
+    hypotheses ``hyps`` (:data:`NOTHING` first, then its candidates, and any
+    :class:`Swap`), normalised: a swap's ``ratio`` against all that the model as it stands
+    holds (the others together)."""
+    swap = np.array([isinstance(c, Swap) for _, c in hyps])
+    p = [
+        floor.probability_model if c is None else 0.0 if s else c.probability
+        for (_, c), s in zip(hyps, swap, strict=True)
+    ]
     p = np.nan_to_num(np.asarray(p, float), nan=0.0)
-    return p / p.sum() if p.sum() > 0 else np.full(len(hyps), 1.0 / len(hyps))
+    plain = p[~swap].sum()
+    p[~swap] = p[~swap] / plain if plain > 0 else 1.0 / max((~swap).sum(), 1)
+    r = np.array([c.ratio for (_, c), s in zip(hyps, swap, strict=True) if s], float)
+    p[swap] = np.clip(np.nan_to_num(r, nan=0.0, posinf=1e6), 0.0, None)
+    return p / p.sum()
 
 
 def _hypothesis_model(d: Diagnosis, cand, rng: np.random.Generator):
     """The user's model at its fitted values with candidate ``cand`` added at values drawn
-    about its fit (:func:`draw_values`); ``cand`` None: the fitted model alone."""
+    about its fit (:func:`draw_values`); ``cand`` None: the fitted model alone; a
+    :class:`Swap`: its base model with the rival drawn so."""
+    if isinstance(cand, Swap):
+        d, cand = cand.base, cand.rival
     fitted = {tuple(k.split(".", 1)): v[0] for k, v in d.fitted.items()}
     model = d.model.with_values(fitted) if fitted else d.model
     if cand is None:
@@ -442,6 +500,7 @@ def suggest(
     dt: float = 2.0,
     keys=None,
     candidates=None,
+    rivals=None,
     progress=None,
 ) -> list[Suggestion]:
     """The catalogued experiments (``keys``: a subset by key) scored for diagnosis ``d``
@@ -452,15 +511,19 @@ def suggest(
     the highest are simulated as often again, and the best score among those of them
     with the highest ``p_right`` leads. ``dt`` s per probed point; ``candidates``: the
     names looked for behind a model at its floor. Empty when the first candidate stands
-    alone."""
+    alone. ``rivals``: {effect of the model: rival names}, a selection's
+    :attr:`Refit.rivals` (at the floor, each rival in its effect's place is a hypothesis
+    too)."""
     say = progress or (lambda _msg: None)
     runs = prepared_runs(part, cell, points)
     cache: dict = {}
     say("hypotheses")
-    base, hyps = hypotheses(part, cell, runs, d, candidates=candidates, dexels=dexels, cache=cache)
+    base, hyps = hypotheses(
+        part, cell, runs, d, candidates=candidates, dexels=dexels, cache=cache, rivals=rivals
+    )
     if len(hyps) < 2:
         return []
-    names = [h for h, c in hyps if c is not None]
+    names = [h for h, c in hyps if c is not None and not isinstance(c, Swap)]
     # Equal weights over the competing candidates the data cannot exclude: the BIC
     # posteriors are overconfident at the top (docs/methods/diagnosis.md, "Probabilities"),
     # and telling the competitors apart is the point. At the floor the posterior stated
@@ -510,13 +573,17 @@ def suggest(
                     )
                 except IKError:  # an arm configuration the cell cannot reach
                     return None
+                # A swap: the model without its effect, the effect among the candidates.
+                swap = cand if isinstance(cand, Swap) else None
                 try:
                     dd = diagnose(
                         part,
                         cell,
                         [*runs, *new],
-                        d.model,
-                        candidates=names,
+                        d.model if swap is None else swap.base.model,
+                        candidates=names
+                        if swap is None
+                        else list(dict.fromkeys([*names, swap.rival.name, swap.effect])),
                         check_top=False,
                         dexels=dexels,
                         cache=cache,
@@ -529,7 +596,8 @@ def suggest(
                 if cand is None:  # the model complete: nothing systematic left
                     won[hname] += not dd.systematic
                 else:
-                    won[hname] += bool(dd.candidates) and dd.candidates[0].name == hname
+                    right = hname if swap is None else swap.rival.name
+                    won[hname] += bool(dd.candidates) and dd.candidates[0].name == right
         return won, failed
 
     def scored(key, words, exps, won, failed, n) -> Suggestion:

@@ -237,11 +237,11 @@ def run_case(case) -> dict:
         sel = None
         for k in range(2):
             if k == 0 and dj.candidates and not separated(dj):
-                basis = dj
+                basis, rivals = dj, None
             else:
                 sel = select_effects(part, cell, runs, model, dexels=DEXELS)
-                basis = sel.steps[-1]
-            ranked = suggest(part, cell, runs, basis, dexels=DEXELS, seeds=seeds)
+                basis, rivals = sel.steps[-1], sel.rivals
+            ranked = suggest(part, cell, runs, basis, dexels=DEXELS, seeds=seeds, rivals=rivals)
             if not ranked:
                 break
             suggested.append(ranked[0].key)
