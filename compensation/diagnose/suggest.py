@@ -8,9 +8,9 @@ last cut's and with a new one worn in on scrap, the arm measured with the tracke
 poses) is simulated under each hypothesis and diagnosed together with the runs already
 measured. The hypotheses: with a systematic residual, the competing candidates (the
 model with each added at its fitted parameters, drawn within their uncertainty); at the
-floor, "nothing more" (the model as fitted) and each candidate the measurement cannot
+floor, "nothing more" (the model as fitted), each candidate the measurement cannot
 exclude (added at values drawn within its interval there: what could hide behind the
-model). The score is the expected probability that the right hypothesis then ranks
+model) and each rival of an effect a selection added, in its place. The score is the expected probability that the right hypothesis then ranks
 first, the hypotheses weighted equally (at the floor by the posterior stated there), per
 cost; the best is the cheapest of those about as likely to decide as the best. Units:
 mm, s; costs in blanks and minutes of probing. The method: docs/methods/diagnosis.md,
