@@ -461,8 +461,13 @@ _WINS = None  # the scoring of one experiment, for the forked workers of _map_wi
 
 
 def _forked_wins(task):
+    from threadpoolctl import threadpool_limits
+
     key, exps, sims = task
-    return key, _WINS(key, exps, [], sims, tell=lambda _msg: None)
+    # One BLAS thread a worker: the workers are the parallelism, and BLAS's own threads
+    # on the same cores contend with them.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return key, _WINS(key, exps, [], sims, tell=lambda _msg: None)
 
 
 def _map_wins(wins, tasks, say):
