@@ -18,6 +18,7 @@ import numpy as np
 
 from cam import se3
 from cam.cl import CUT
+from cam.memo import memoized
 
 __all__ = [
     "Engagement",
@@ -172,6 +173,9 @@ class Execution:
     converged: bool
 
 
+# Memoised: every execution of a program and every cut length asks for it again (65 times
+# in one suggestion's 20 simulations, 56 ms each; a hit costs 0.6 ms).
+@memoized()
 def nominal_engagement(program, part) -> Engagement:
     """Engagement of the commanded path: on cutting samples the radial depth is the part
     file's allowance less the offset of the cutter's side from the design surface at the
