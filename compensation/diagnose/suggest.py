@@ -1,5 +1,5 @@
-"""What to measure next when a diagnosis cannot tell its best candidates apart, or when
-it reaches the floor and an effect could hide behind the model.
+"""What to measure next when a diagnosis cannot tell its best candidates apart, or when it
+reaches the floor and an effect could hide behind the model.
 
 Each experiment of a catalogue (a denser datum scan, the datums probed again, lines
 along the tool axis, a cut after a warm-up with a new cutter, cuts with the arm turned
@@ -10,11 +10,12 @@ measured. The hypotheses: with a systematic residual, the competing candidates (
 model with each added at its fitted parameters, drawn within their uncertainty); at the
 floor, "nothing more" (the model as fitted), each candidate the measurement cannot
 exclude (added at values drawn within its interval there: what could hide behind the
-model) and each rival of an effect a selection added, in its place. The score is the expected probability that the right hypothesis then ranks
-first, the hypotheses weighted equally (at the floor by the posterior stated there), per
-cost; the best is the cheapest of those about as likely to decide as the best. Units:
-mm, s; costs in blanks and minutes of probing. The method: docs/methods/diagnosis.md,
-"Suggesting the next experiment".
+model) and each rival of an effect a selection added, in its place. The score is the
+expected probability that the right hypothesis then ranks first, the hypotheses weighted
+equally (at the floor by the posterior stated there), per cost; the best is the cheapest
+of those about as likely to decide as the best. Units: mm, s; costs in blanks and
+minutes of probing. The method: docs/methods/diagnosis.md, "Suggesting the next
+experiment".
 """
 
 from __future__ import annotations
@@ -254,7 +255,7 @@ class Swap:
 def hypotheses(
     part, cell, runs, d: Diagnosis, *, candidates=None, dexels=(100, 15), cache=None, rivals=None
 ):
-    """(the diagnosis the hypotheses are drawn from, [(name, candidate, a :class:`Swap`
+    """(the diagnosis the hypotheses are drawn from, [(name, a candidate, a :class:`Swap`
     or None)]) for the suggestion after diagnosis ``d`` of ``runs``: with a systematic
     residual its competing candidates (none when the first stands alone); at the floor,
     :data:`NOTHING` (None) and every candidate (``candidates``: names, default all the
