@@ -37,8 +37,9 @@ class Refit:
     """Diagnoses of the model and of the model after each step, in order; ``added`` names
     each step: the effect it added (add and refit, a selection's forward step) or "drop
     NAME" (a selection's backward step); ``rivals`` {effect of the last model added on the
-    way: the rivals (:func:`swap_rivals`) where it was proposed, not in the model}: what
-    could stand in its place (the suggestion's hypotheses at the floor)."""
+    way: its rivals (:func:`swap_rivals`) where it was proposed and, in a selection, in
+    the last ranking of the model without it; none in the model}: what could stand in its
+    place (the suggestion's hypotheses at the floor)."""
 
     steps: tuple[Diagnosis, ...]
     added: tuple[str, ...]
