@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robotprog.ident._common import _int_arg, _positive, _ro, _signal
+from robotprog.ident._common import as_signal, int_arg, positive_arg, read_only
 
 __all__ = ["ETFE", "etfe_periodic"]
 
@@ -55,14 +55,14 @@ def etfe_periodic(
     (a multisine's ``lines``), default every bin but DC whose mean input amplitude exceeds
     1e-6 of the largest.
     """
-    P = _int_arg(period_samples, "period_samples", 2)
-    dt = _positive(dt, "dt")
-    start = _int_arg(start, "start", 0)
-    skip = _int_arg(skip_periods, "skip_periods", 0)
-    ua = _signal(u, "u")
+    P = int_arg(period_samples, "period_samples", 2)
+    dt = positive_arg(dt, "dt")
+    start = int_arg(start, "start", 0)
+    skip = int_arg(skip_periods, "skip_periods", 0)
+    ua = as_signal(u, "u")
     if ua.shape[1] != 1:
         raise ValueError(f"u must be a single input channel, got {ua.shape[1]}")
-    ya = _signal(y, "y")
+    ya = as_signal(y, "y")
     if ya.shape[0] != ua.shape[0]:
         raise ValueError(
             f"u and y must have the same number of samples, got {ua.shape[0]} and {ya.shape[0]}"
@@ -102,13 +102,13 @@ def etfe_periodic(
     single = ya.shape[1] == 1 and np.ndim(y) == 1
     sq = (lambda x: x[:, 0]) if single else (lambda x: x)
     return ETFE(
-        f=_ro(lines / (P * dt)),
-        lines=_ro(lines),
-        G=_ro(sq(G)),
-        var_G=_ro(sq(var_G)),
-        var_Y=_ro(sq(var_Y)),
-        var_U=_ro(var_U),
-        cov_YU=_ro(sq(cov_YU)),
+        f=read_only(lines / (P * dt)),
+        lines=read_only(lines),
+        G=read_only(sq(G)),
+        var_G=read_only(sq(var_G)),
+        var_Y=read_only(sq(var_Y)),
+        var_U=read_only(var_U),
+        cov_YU=read_only(sq(cov_YU)),
         periods=n_per,
         dt=dt,
     )

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.signal as ssig
 
-from robotprog.ident._common import _positive, _tf
+from robotprog.ident._common import as_tf, positive_arg
 
 __all__ = [
     "Resonance",
@@ -27,7 +27,7 @@ __all__ = [
 def simulate(b, a, u) -> np.ndarray:
     """y = B(q) / A(q) u from rest (zero initial state): ``scipy.signal.lfilter(b, a, u)``
     along axis 0. u : (N,) or (N, k), every column filtered alike; y has u's shape."""
-    b, a = _tf(b, a)
+    b, a = as_tf(b, a)
     u = np.asarray(u, dtype=float)
     if u.ndim not in (1, 2):
         raise ValueError(f"u must have shape (N,) or (N, k), got {u.shape}")
@@ -37,7 +37,7 @@ def simulate(b, a, u) -> np.ndarray:
 def predict(b, a, u, y) -> np.ndarray:
     """One-step-ahead ARX prediction y_hat[t] = (1 - A(q)) y[t] + B(q) u[t], with samples
     before t = 0 taken as zero. u, y : (N,) (or matching (N, k)); returns y's shape."""
-    b, a = _tf(b, a)
+    b, a = as_tf(b, a)
     u = np.asarray(u, dtype=float)
     y = np.asarray(y, dtype=float)
     if u.shape != y.shape or u.ndim not in (1, 2):
@@ -51,8 +51,8 @@ def predict(b, a, u, y) -> np.ndarray:
 def freqresp_tf(b, a, f, dt: float) -> np.ndarray:
     """G(e^{j 2 pi f dt}) = B(z^-1) / A(z^-1) at the frequencies f (Hz). Returns (nf,) complex
     (the shape of f)."""
-    b, a = _tf(b, a)
-    dt = _positive(dt, "dt")
+    b, a = as_tf(b, a)
+    dt = positive_arg(dt, "dt")
     f = np.asarray(f, dtype=float)
     zi = np.exp(-2j * np.pi * f * dt)  # z^-1
     return np.polyval(b[::-1], zi) / np.polyval(a[::-1], zi)
@@ -82,7 +82,7 @@ def freqresp_ss(A, B, C, D, f, dt: float) -> np.ndarray:
     """C (zI - A)^-1 B + D at z = e^{j 2 pi f dt}, f (nf,) Hz. Returns (nf, l, m) complex,
     for SISO too (``[:, 0, 0]`` is the scalar response)."""
     A, B, C, D = _ss(A, B, C, D)
-    dt = _positive(dt, "dt")
+    dt = positive_arg(dt, "dt")
     f = np.atleast_1d(np.asarray(f, dtype=float))
     if f.ndim != 1:
         raise ValueError(f"f must be 1-D, got shape {f.shape}")
@@ -101,7 +101,7 @@ def poles(model) -> np.ndarray:
     if hasattr(model, "poles"):
         return np.asarray(model.poles)
     if isinstance(model, tuple | list) and len(model) == 2:
-        _, a = _tf(*model)
+        _, a = as_tf(*model)
         return np.roots(a) if a.size > 1 else np.zeros(0, complex)
     if isinstance(model, tuple | list) and len(model) == 4:
         A = _ss(*model)[0]
@@ -113,7 +113,7 @@ def pole_frequency_damping(p, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Natural frequency (Hz) and damping ratio of discrete poles p through s = ln(p) / dt:
     f_n = |s| / (2 pi), zeta = -Re(s) / |s|. A pole at z = 0 gives (inf, 1); an unstable
     pole has zeta < 0."""
-    dt = _positive(dt, "dt")
+    dt = positive_arg(dt, "dt")
     p = np.asarray(p, dtype=complex)
     fn = np.full(p.shape, np.inf)
     zeta = np.ones(p.shape)
@@ -152,7 +152,7 @@ def resonances(
     resonance), its damping ratio is below ``max_damping`` (unstable poles, zeta < 0, are
     kept: they are the least damped of all) and f_min <= f_n <= f_max (Hz).
     """
-    dt = _positive(dt, "dt")
+    dt = positive_arg(dt, "dt")
     if not 0 < max_damping <= 1:
         raise ValueError(f"max_damping must lie in (0, 1], got {max_damping}")
     p = poles(model)

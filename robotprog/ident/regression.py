@@ -11,16 +11,16 @@ from numpy.lib.stride_tricks import sliding_window_view
 from scipy.special import expit
 
 from robotprog.ident._common import (
-    _RANK_TOL,
-    _cov_from_R,
-    _experiments,
-    _int_arg,
-    _lagged,
-    _lstsq_qr,
-    _ParameterStats,
-    _positive,
-    _ro,
-    _siso,
+    RANK_TOL,
+    ParameterStats,
+    check_siso,
+    cov_from_R,
+    int_arg,
+    lagged_columns,
+    lstsq_qr,
+    positive_arg,
+    read_only,
+    split_experiments,
 )
 
 __all__ = ["FIR_KINDS", "ARXResult", "FIRResult", "arx", "fir"]
@@ -30,7 +30,7 @@ FIR_KINDS = ("ls", "ridge", "tc", "dc")  # the estimate kinds fir() returns
 
 
 @dataclass(frozen=True, eq=False)
-class ARXResult(_ParameterStats):
+class ARXResult(ParameterStats):
     """An ARX model A(q) y = B(q) u + e.
 
     b : (nk + nb,) and a : (na + 1,) in the lfilter convention; theta : (na + nb,) =
@@ -67,13 +67,13 @@ def arx(u, y, na: int, nb: int, nk: int = 1, dt: float | None = None) -> ARXResu
     rows t >= max(na, nk + nb - 1) of its own samples only). Solved by QR of the
     regression, not the normal equations. dt (s) is carried into the result.
     """
-    na = _int_arg(na, "na", 0)
-    nb = _int_arg(nb, "nb", 1)
-    nk = _int_arg(nk, "nk", 0)
+    na = int_arg(na, "na", 0)
+    nb = int_arg(nb, "nb", 1)
+    nk = int_arg(nk, "nk", 0)
     if dt is not None:
-        dt = _positive(dt, "dt")
-    us, ys = _experiments(u, y)
-    _siso(us, ys, "arx")
+        dt = positive_arg(dt, "dt")
+    us, ys = split_experiments(u, y)
+    check_siso(us, ys, "arx")
     t0 = max(na, nk + nb - 1)
     p = na + nb
     blocks, targets = [], []
@@ -82,7 +82,9 @@ def arx(u, y, na: int, nb: int, nk: int = 1, dt: float | None = None) -> ARXResu
         rows = ue.size - t0
         if rows <= 0:
             continue
-        blocks.append(np.hstack([-_lagged(ye, 1, na, t0, rows), _lagged(ue, nk, nb, t0, rows)]))
+        blocks.append(
+            np.hstack([-lagged_columns(ye, 1, na, t0, rows), lagged_columns(ue, nk, nb, t0, rows)])
+        )
         targets.append(ye[t0:])
     n_obs = sum(b.shape[0] for b in blocks)
     if n_obs <= p:
@@ -93,7 +95,7 @@ def arx(u, y, na: int, nb: int, nk: int = 1, dt: float | None = None) -> ARXResu
         )
     Phi = np.vstack(blocks)
     Y = np.concatenate(targets)
-    theta, R, cond = _lstsq_qr(
+    theta, R, cond = lstsq_qr(
         Phi, Y, "arx", "u is not persistently exciting of order nb, or na/nb exceed the system"
     )
     e = Y - Phi @ theta
@@ -101,23 +103,23 @@ def arx(u, y, na: int, nb: int, nk: int = 1, dt: float | None = None) -> ARXResu
     a = np.concatenate([[1.0], theta[:na]])
     b = np.concatenate([np.zeros(nk), theta[na:]])
     return ARXResult(
-        b=_ro(b),
-        a=_ro(a),
-        theta=_ro(theta),
-        cov=_ro(_cov_from_R(R, sigma2)),
+        b=read_only(b),
+        a=read_only(a),
+        theta=read_only(theta),
+        cov=read_only(cov_from_R(R, sigma2)),
         sigma2=sigma2,
         cond=cond,
         n_obs=n_obs,
         na=na,
         nb=nb,
         nk=nk,
-        residuals=_ro(e),
+        residuals=read_only(e),
         dt=dt,
     )
 
 
 @dataclass(frozen=True, eq=False)
-class FIRResult(_ParameterStats):
+class FIRResult(ParameterStats):
     """Impulse-response estimate y[t] = sum_k taps[k] u[t-k] + e[t].
 
     taps : (n,) = theta; cov : (n, n) covariance of the estimate (for kind "ls" the usual
@@ -252,7 +254,7 @@ def fir(
     kernel whose hyperparameters and noise variance maximise the marginal likelihood
     (empirical Bayes, Chen, Ohlsson & Ljung 2012); then reg must be 0.
     """
-    n = _int_arg(n_taps, "n_taps", 1)
+    n = int_arg(n_taps, "n_taps", 1)
     reg = float(reg)
     if not np.isfinite(reg) or reg < 0:
         raise ValueError(f"reg must be a finite number >= 0, got {reg}")
@@ -261,9 +263,9 @@ def fir(
     if kernel is not None and reg > 0:
         raise ValueError("reg and kernel are exclusive: the kernel sets its own scale")
     if dt is not None:
-        dt = _positive(dt, "dt")
-    us, ys = _experiments(u, y)
-    _siso(us, ys, "fir")
+        dt = positive_arg(dt, "dt")
+    us, ys = split_experiments(u, y)
+    check_siso(us, ys, "fir")
     blocks, targets = [], []
     for ue, ye in zip(us, ys, strict=True):
         if ue.shape[0] >= n:
@@ -279,18 +281,18 @@ def fir(
     Y = np.concatenate(targets)
     what = "u is not persistently exciting of order n_taps"
     if kernel is None and reg == 0:
-        taps, R, cond = _lstsq_qr(Phi, Y, "fir", what)
+        taps, R, cond = lstsq_qr(Phi, Y, "fir", what)
         e = Y - Phi @ taps
         sigma2 = float(e @ e / (n_obs - n))
         return FIRResult(
-            taps=_ro(taps),
-            cov=_ro(_cov_from_R(R, sigma2)),
+            taps=read_only(taps),
+            cov=read_only(cov_from_R(R, sigma2)),
             sigma2=sigma2,
             cond=cond,
             n_obs=n_obs,
             kind="ls",
             hyperparameters={},
-            residuals=_ro(e),
+            residuals=read_only(e),
             dt=dt,
         )
     # One QR of the data; the regularised problems then live in n dimensions.
@@ -309,18 +311,18 @@ def fir(
         Minv = Ri @ Ri.T  # (Phi^T Phi + reg I)^-1
         cov = sigma2 * Minv @ (R.T @ R) @ Minv
         return FIRResult(
-            taps=_ro(taps),
-            cov=_ro(0.5 * (cov + cov.T)),
+            taps=read_only(taps),
+            cov=read_only(0.5 * (cov + cov.T)),
             sigma2=sigma2,
             cond=cond,
             n_obs=n_obs,
             kind="ridge",
             hyperparameters={"reg": reg},
-            residuals=_ro(e),
+            residuals=read_only(e),
             dt=dt,
         )
     yy = float(Y @ Y)
-    if n_obs > n and cond < _RANK_TOL:
+    if n_obs > n and cond < RANK_TOL:
         s2_init = float((yy - ry @ ry) / (n_obs - n))
     else:
         s2_init = yy / n_obs
@@ -329,14 +331,14 @@ def fir(
     taps, cov, sigma2, hyper, logml = _kernel_fit(kernel, R, ry, yy, n_obs, s2_init)
     e = Y - Phi @ taps
     return FIRResult(
-        taps=_ro(taps),
-        cov=_ro(cov),
+        taps=read_only(taps),
+        cov=read_only(cov),
         sigma2=sigma2,
         cond=cond,
         n_obs=n_obs,
         kind=kernel,
         hyperparameters=hyper,
         log_marginal_likelihood=logml,
-        residuals=_ro(e),
+        residuals=read_only(e),
         dt=dt,
     )

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robotprog.ident._common import _int_arg, _positive, _ro
+from robotprog.ident._common import int_arg, positive_arg, read_only
 
 __all__ = ["Chirp", "Multisine", "chirp", "multisine"]
 
@@ -48,9 +48,9 @@ def chirp(
     ``ramp`` (s) fades the sweep in and out with raised-cosine tapers so that the
     commanded motion starts and ends smoothly; 0 keeps the plain sweep.
     """
-    dt = _positive(dt, "dt")
-    T = _positive(duration, "duration")
-    amplitude = _positive(amplitude, "amplitude")
+    dt = positive_arg(dt, "dt")
+    T = positive_arg(duration, "duration")
+    amplitude = positive_arg(amplitude, "amplitude")
     nyquist = 0.5 / dt
     f0, f1 = float(f0), float(f1)
     for name, f in (("f0", f0), ("f1", f1)):
@@ -80,7 +80,7 @@ def chirp(
         raise ValueError(f"ramp must lie in [0, duration / 2], got {ramp}")
     w = _fade(n, ramp_n) * _fade(n, ramp_n)[::-1]
     u = amplitude * w * np.sin(phi)
-    return Chirp(t=_ro(t), u=_ro(u), f_inst=_ro(f_inst), dt=dt, method=method)
+    return Chirp(t=read_only(t), u=read_only(u), f_inst=read_only(f_inst), dt=dt, method=method)
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,11 +138,11 @@ def multisine(
     ``ramp_samples`` > 0 prepends that many samples of the signal's own periodic past,
     faded in by a raised cosine, so an experiment starts from zero without a step.
     """
-    dt = _positive(dt, "dt")
-    P = _int_arg(period_samples, "period_samples", 4)
-    periods = _int_arg(periods, "periods", 1)
-    ramp = _int_arg(ramp_samples, "ramp_samples", 0)
-    amplitude = _positive(amplitude, "amplitude")
+    dt = positive_arg(dt, "dt")
+    P = int_arg(period_samples, "period_samples", 4)
+    periods = int_arg(periods, "periods", 1)
+    ramp = int_arg(ramp_samples, "ramp_samples", 0)
+    amplitude = positive_arg(amplitude, "amplitude")
     f_min, f_max = float(f_min), float(f_max)
     if not (np.isfinite(f_min) and np.isfinite(f_max)) or f_min < 0 or f_max < f_min:
         raise ValueError(f"need 0 <= f_min <= f_max, got f_min={f_min}, f_max={f_max}")
@@ -178,15 +178,15 @@ def multisine(
         lead = np.zeros(0)
     u = np.concatenate([lead, np.tile(period, periods)])
     return Multisine(
-        t=_ro(np.arange(u.size) * dt),
-        u=_ro(u),
+        t=read_only(np.arange(u.size) * dt),
+        u=read_only(u),
         dt=dt,
         period_samples=P,
         periods=periods,
         ramp_samples=ramp,
-        lines=_ro(lines),
-        freqs=_ro(lines * df),
-        phases=_ro(np.mod(phases, 2 * np.pi)),
+        lines=read_only(lines),
+        freqs=read_only(lines * df),
+        phases=read_only(np.mod(phases, 2 * np.pi)),
         amplitude=amplitude,
         crest_factor=crest_factor,
     )

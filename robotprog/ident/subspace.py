@@ -8,7 +8,7 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.lib.stride_tricks import sliding_window_view
 
-from robotprog.ident._common import _experiments, _int_arg, _positive, _ro
+from robotprog.ident._common import int_arg, positive_arg, read_only, split_experiments
 
 __all__ = ["SubspaceResult", "n4sid"]
 
@@ -107,14 +107,14 @@ def n4sid(
     B, D and each experiment's x0 then minimise the simulation error, a linear least-squares
     problem once A and C are fixed. ``feedthrough=False`` fixes D = 0.
     """
-    i = _int_arg(horizon, "horizon", 2)
+    i = int_arg(horizon, "horizon", 2)
     if dt is not None:
-        dt = _positive(dt, "dt")
-    us, ys = _experiments(u, y)
+        dt = positive_arg(dt, "dt")
+    us, ys = split_experiments(u, y)
     nu, ny = us[0].shape[1], ys[0].shape[1]
     n_max = (i - 1) * ny
     if order is not None:
-        order = _int_arg(order, "order", 1)
+        order = int_arg(order, "order", 1)
         if order > n_max:
             raise ValueError(
                 f"order {order} needs horizon >= {-(-order // ny) + 1} for {ny} output(s): the "
@@ -187,7 +187,7 @@ def n4sid(
         )
     B_s = theta[:nb].reshape(nu, n).T
     D_s = theta[nb : nb + nd].reshape(ny, nu) if feedthrough else np.zeros((ny, nu))
-    x0 = tuple(_ro(theta[nb + nd + n * e : nb + nd + n * (e + 1)]) for e in range(n_exp))
+    x0 = tuple(read_only(theta[nb + nd + n * e : nb + nd + n * (e + 1)]) for e in range(n_exp))
     err = (Yv - Phi @ theta).reshape(-1, ny) * sy
     y_all = np.vstack(ys)
     residual_var = np.mean(err**2, axis=0)
@@ -195,15 +195,15 @@ def n4sid(
     with np.errstate(divide="ignore", invalid="ignore"):
         fit = 100.0 * (1.0 - np.linalg.norm(err, axis=0) / den)
     return SubspaceResult(
-        A=_ro(A_s),
-        B=_ro(B_s / su),
-        C=_ro(sy[:, None] * C_s),
-        D=_ro(sy[:, None] * D_s / su),
-        singular_values=_ro(s),
+        A=read_only(A_s),
+        B=read_only(B_s / su),
+        C=read_only(sy[:, None] * C_s),
+        D=read_only(sy[:, None] * D_s / su),
+        singular_values=read_only(s),
         order=n,
         horizon=i,
         x0=x0,
-        residual_var=_ro(residual_var),
-        fit=_ro(fit),
+        residual_var=read_only(residual_var),
+        fit=read_only(fit),
         dt=dt,
     )

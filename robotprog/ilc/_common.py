@@ -6,7 +6,15 @@ from collections.abc import Mapping
 
 import numpy as np
 
-__all__: list[str] = []  # shared by the package's modules, none public
+__all__ = [
+    "TF",
+    "TFMatrix",
+    "as2d",
+    "bmm",
+    "read_only",
+    "restore",
+    "time_weights",
+]  # for the package's own modules; not re-exported
 
 
 TF = tuple[np.ndarray, np.ndarray]  # (b, a) in powers of z^-1
@@ -15,7 +23,7 @@ TF = tuple[np.ndarray, np.ndarray]  # (b, a) in powers of z^-1
 TFMatrix = Mapping[tuple[int, int], TF]  # (output axis i, input axis j) -> (b, a)
 
 
-def _as2d(x) -> tuple[np.ndarray, bool]:
+def as2d(x) -> tuple[np.ndarray, bool]:
     """(N,) or (N, m) -> (N, m) float and whether the input was 1-D."""
     x = np.asarray(x, dtype=float)
     if x.ndim == 1:
@@ -25,17 +33,17 @@ def _as2d(x) -> tuple[np.ndarray, bool]:
     return x, False
 
 
-def _restore(x: np.ndarray, was_1d: bool) -> np.ndarray:
+def restore(x: np.ndarray, was_1d: bool) -> np.ndarray:
     return x[:, 0] if was_1d else x
 
 
-def _ro(a) -> np.ndarray:
+def read_only(a) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
     return a
 
 
-def _weights(value, N: int, k: int, name: str, strict: bool) -> np.ndarray:
+def time_weights(value, N: int, k: int, name: str, strict: bool) -> np.ndarray:
     w = np.asarray(value, float)
     if w.ndim == 0:
         w = np.full((N, k), float(w))
@@ -48,7 +56,7 @@ def _weights(value, N: int, k: int, name: str, strict: bool) -> np.ndarray:
     return w
 
 
-def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Stacked a @ b; an outer product (inner size 1) by broadcasting, much faster than
     numpy's matmul on many tiny matrices."""
     return a * b if a.shape[-1] == 1 else a @ b

@@ -13,7 +13,7 @@ import scipy.signal
 import scipy.sparse
 import scipy.sparse.linalg
 
-from robotprog.ilc._common import TF, TFMatrix, _as2d, _restore
+from robotprog.ilc._common import TF, TFMatrix, as2d, restore
 
 __all__ = [
     "StableInverse",
@@ -145,17 +145,17 @@ class ZeroPhaseLowpass:
 
     def __call__(self, x) -> np.ndarray:
         """Q x for x (N,) or (N, m) (each column filtered)."""
-        x2, was_1d = _as2d(x)
+        x2, was_1d = as2d(x)
         n = len(x2)
         p = self._pad_length(n)
         zi = self._zi(x2.shape[1])
         y = self._pass(self._extend(x2, p), zi)
         y = self._pass(y[::-1], zi)[::-1]
-        return _restore(np.ascontiguousarray(y[p : p + n]), was_1d)
+        return restore(np.ascontiguousarray(y[p : p + n]), was_1d)
 
     def adjoint(self, w) -> np.ndarray:
         """Q' w, the exact transpose of :meth:`__call__` (for singular-value estimates)."""
-        w2, was_1d = _as2d(w)
+        w2, was_1d = as2d(w)
         n = len(w2)
         p = self._pad_length(n)
         zi = self._zi(w2.shape[1])
@@ -163,7 +163,7 @@ class ZeroPhaseLowpass:
         v[p : p + n] = w2
         v = self._pass_adjoint(v[::-1], zi)[::-1]
         v = self._pass_adjoint(v, zi)
-        return _restore(self._extend_adjoint(v, n, p), was_1d)
+        return restore(self._extend_adjoint(v, n, p), was_1d)
 
     def matrix(self, n: int) -> np.ndarray:
         """The (n, n) matrix of Q on a record of n samples (small n only)."""
@@ -248,14 +248,14 @@ def apply_inverse(inv: StableInverse, e) -> np.ndarray:
     """L~ e over a finite record: filter e (N,) or (N, m) with num / den from the steady
     state of its first sample, then advance by ``inv.preview`` samples (the record's last
     value is held for the samples looked ahead past the end)."""
-    e2, was_1d = _as2d(e)
+    e2, was_1d = as2d(e)
     ext = np.concatenate([e2, np.repeat(e2[-1:], inv.preview, axis=0)])
     zi = scipy.signal.lfilter_zi(inv.num, inv.den)
     if zi.size:
         v = scipy.signal.lfilter(inv.num, inv.den, ext, axis=0, zi=zi[:, None] * ext[0])[0]
     else:
         v = scipy.signal.lfilter(inv.num, inv.den, ext, axis=0)
-    return _restore(v[inv.preview :], was_1d)
+    return restore(v[inv.preview :], was_1d)
 
 
 def apply_tf(b, a, x) -> np.ndarray:
@@ -271,11 +271,11 @@ def tf_diagonal(tfs: Sequence[TF]) -> dict[tuple[int, int], TF]:
 def apply_tf_matrix(tfs: TFMatrix, x) -> np.ndarray:
     """y_i = sum_j G_ij x_j for a transfer-function matrix {(i, j): (b, a)} (missing entries
     are zero); x (N, m) -> y (N, m)."""
-    x2, was_1d = _as2d(x)
+    x2, was_1d = as2d(x)
     y = np.zeros_like(x2)
     for (i, j), (b, a) in tfs.items():
         y[:, i] += apply_tf(b, a, x2[:, j])
-    return _restore(y, was_1d)
+    return restore(y, was_1d)
 
 
 def process_force_model(gain: float, tau: float, dt: float) -> TF:

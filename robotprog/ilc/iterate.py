@@ -8,7 +8,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from robotprog.ilc._common import _as2d
+from robotprog.ilc._common import as2d
 from robotprog.ilc.optimal import ConvergenceCheck
 
 __all__ = ["ILCResult", "IterationRecord", "Status", "error_stats", "run_ilc"]
@@ -38,7 +38,7 @@ class IterationRecord:
 
 def error_stats(e, iteration: int = 0) -> IterationRecord:
     """RMS and max |e| of an error (N,) or (N, m), overall and per axis."""
-    e2, _ = _as2d(e)
+    e2, _ = as2d(e)
     a = np.abs(e2)
     return IterationRecord(iteration, float(np.sqrt(np.mean(e2**2))), float(a.max()),
                            np.sqrt(np.mean(e2**2, axis=0)), a.max(axis=0))  # fmt: skip

@@ -10,7 +10,7 @@ import scipy.signal
 import scipy.sparse
 import scipy.sparse.linalg
 
-from robotprog.ilc._common import TFMatrix, _as2d, _restore
+from robotprog.ilc._common import TFMatrix, as2d, restore
 from robotprog.ilc.filters import (
     StableInverse,
     apply_inverse,
@@ -47,8 +47,8 @@ def arm_side_update(
     force model {(i, j): (b, a)}, mm -> N (the milling paper's force in X comes from the
     velocity in Z and vice versa: off-diagonal entries). Returns u+ (N, m).
     """
-    u2, was_1d = _as2d(u)
-    e2, _ = _as2d(e)
+    u2, was_1d = as2d(u)
+    e2, _ = as2d(e)
     if len(inverses) != e2.shape[1]:
         raise ValueError(f"one inverse per axis: got {len(inverses)} for {e2.shape[1]} axes")
     v = e2
@@ -58,7 +58,7 @@ def arm_side_update(
     out = u2 + step
     if q is not None:
         out = q(out)
-    return _restore(out, was_1d)
+    return restore(out, was_1d)
 
 
 def force_measurement_error(r, y_r, f, g_k: TFMatrix) -> np.ndarray:
@@ -70,8 +70,8 @@ def force_measurement_error(r, y_r, f, g_k: TFMatrix) -> np.ndarray:
     error that neither the resolvers nor the force sensor see (a kinematic offset), so the
     update (:func:`arm_side_update` on this error) leaves such an offset in place.
     """
-    r2, was_1d = _as2d(r)
-    return _restore(r2 - _as2d(y_r)[0] - _as2d(apply_tf_matrix(g_k, f))[0], was_1d)
+    r2, was_1d = as2d(r)
+    return restore(r2 - as2d(y_r)[0] - as2d(apply_tf_matrix(g_k, f))[0], was_1d)
 
 
 def els_correction(e, g, h: float = 1000.0) -> np.ndarray:
@@ -91,7 +91,7 @@ def els_correction(e, g, h: float = 1000.0) -> np.ndarray:
     lfilter(g, [1]) convention (g[0] at lag 0, leading zeros = delay), or (k, m_g) one per
     joint; h : regularisation (paper: 1000). Returns delta, e's shape, rad.
     """
-    e2, was_1d = _as2d(e)
+    e2, was_1d = as2d(e)
     N, k = e2.shape
     g2 = np.atleast_2d(np.asarray(g, float))
     if g2.shape[0] == 1 and k > 1:
@@ -115,7 +115,7 @@ def els_correction(e, g, h: float = 1000.0) -> np.ndarray:
         rhs = scipy.signal.lfilter(gj[::-1], [1.0], np.r_[e2[:, j], np.zeros(mg - 1)])
         rhs = rhs[mg - 1 :]  # G' e: correlation of e with g
         out[:, j] = scipy.linalg.solveh_banded(ab, rhs, lower=True, check_finite=False)
-    return _restore(out, was_1d)
+    return restore(out, was_1d)
 
 
 def els_update(correction, e, g, h: float = 1000.0) -> np.ndarray:

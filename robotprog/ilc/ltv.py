@@ -14,7 +14,7 @@ import scipy.signal
 import scipy.sparse
 import scipy.sparse.linalg
 
-from robotprog.ilc._common import _ro
+from robotprog.ilc._common import read_only
 
 __all__ = [
     "LTVARX",
@@ -23,7 +23,9 @@ __all__ = [
     "hat_weights",
     "interpolate_arx",
     "interpolate_state_space",
+    "lower_band",
     "path_distance",
+    "upper_band",
 ]
 
 
@@ -40,7 +42,7 @@ class LTVStateSpace:
 
     def __post_init__(self) -> None:
         for name in "ABCD":
-            object.__setattr__(self, name, _ro(getattr(self, name)))
+            object.__setattr__(self, name, read_only(getattr(self, name)))
         N, n, m, p = self.N, self.n, self.m, self.p
         shapes = {"A": (N, n, n), "B": (N, n, m), "C": (N, p, n), "D": (N, p, m)}
         for name, shape in shapes.items():
@@ -99,7 +101,7 @@ class LTVARX:
     b: np.ndarray
 
     def __post_init__(self) -> None:
-        a, b = _ro(self.a), _ro(self.b)
+        a, b = read_only(self.a), read_only(self.b)
         object.__setattr__(self, "a", a)
         object.__setattr__(self, "b", b)
         if a.ndim != 4 or b.ndim != 4 or a.shape[0] != b.shape[0]:
@@ -140,11 +142,11 @@ class LTVARX:
     @cached_property
     def _a_banded(self) -> tuple[np.ndarray, int]:
         """Lifted a as lower-banded storage for scipy.linalg.solve_banded."""
-        return _lower_band(self._A_lift)
+        return lower_band(self._A_lift)
 
     @cached_property
     def _at_banded(self) -> tuple[np.ndarray, int]:
-        return _upper_band(self._A_lift.T.tocsr())
+        return upper_band(self._A_lift.T.tocsr())
 
     def simulate(self, u) -> np.ndarray:
         """y = G u (N, p) for u (N, m) (or (N, m, k)); a banded triangular solve."""
@@ -193,7 +195,7 @@ class LTVARX:
         return LTVStateSpace(A, B, C, D)
 
 
-def _lower_band(M) -> tuple[np.ndarray, int]:
+def lower_band(M) -> tuple[np.ndarray, int]:
     M = M.tocoo()
     kl = int((M.row - M.col).max(initial=0))
     ab = np.zeros((kl + 1, M.shape[1]))
@@ -201,7 +203,7 @@ def _lower_band(M) -> tuple[np.ndarray, int]:
     return ab, kl
 
 
-def _upper_band(M) -> tuple[np.ndarray, int]:
+def upper_band(M) -> tuple[np.ndarray, int]:
     M = M.tocoo()
     ku = int((M.col - M.row).max(initial=0))
     ab = np.zeros((ku + 1, M.shape[1]))

@@ -14,9 +14,9 @@ import scipy.signal
 import scipy.sparse
 import scipy.sparse.linalg
 
-from robotprog.ilc._common import _as2d, _mm, _restore, _weights
+from robotprog.ilc._common import as2d, bmm, restore, time_weights
 from robotprog.ilc.filters import ZeroPhaseLowpass
-from robotprog.ilc.ltv import LTVARX, LTVStateSpace, _lower_band
+from robotprog.ilc.ltv import LTVARX, LTVStateSpace, lower_band
 
 __all__ = ["ConvergenceCheck", "NormOptimalILC", "convergence_factor", "norm_optimal"]
 
@@ -67,7 +67,7 @@ class _BandedSolver:
             S = (self.Al @ scipy.sparse.diags(1.0 / self.v) @ self.Al.T) + (
                 self.Bl @ scipy.sparse.diags(1.0 / self.w) @ self.Bl.T
             )
-            ab, _ = _lower_band(scipy.sparse.tril(S))
+            ab, _ = lower_band(scipy.sparse.tril(S))
         self.chol = scipy.linalg.cholesky_banded(ab, lower=True, check_finite=False)
 
     def solve(self, r: np.ndarray, z: np.ndarray | None) -> np.ndarray:
@@ -116,8 +116,8 @@ class _RiccatiSolver:
         CtV = C.swapaxes(-1, -2) * self.v[:, :, None, :]  # (N, nb, n, p)
         self.DtV = D.swapaxes(-1, -2) * self.v[:, :, None, :]  # (N, nb, m, p)
         # stage cost x'Qx x + 2 x'S u + u'R u: formed for all samples outside the loop
-        Qx, St = _mm(CtV, C), _mm(CtV, D).swapaxes(-1, -2)
-        R = _mm(self.DtV, D) + self.w[..., None] * np.eye(m)
+        Qx, St = bmm(CtV, C), bmm(CtV, D).swapaxes(-1, -2)
+        R = bmm(self.DtV, D) + self.w[..., None] * np.eye(m)
         P = np.zeros((nb, n, n))
         K_out, H_out = self.K, self.Hinv
         for i in range(N - 1, -1, -1):  # inherently recursive; keep it tight
@@ -131,8 +131,8 @@ class _RiccatiSolver:
             P = 0.5 * (P + P.swapaxes(-1, -2))
             K_out[i], H_out[i] = K, Hinv
         # closed loop F = A - B K and the costate source (C - D K)' V, formed once
-        self.F = A - _mm(B, self.K)
-        self.E = (C - _mm(D, self.K)).swapaxes(-1, -2) * self.v[:, :, None, :]
+        self.F = A - bmm(B, self.K)
+        self.E = (C - bmm(D, self.K)).swapaxes(-1, -2) * self.v[:, :, None, :]
 
     def solve(self, r: np.ndarray, z: np.ndarray | None) -> np.ndarray:
         """r (N, nb, p), z (N, nb, m) or None -> du (N, nb, m)."""
@@ -184,9 +184,9 @@ class NormOptimalILC:
     def solve(self, r, z=None) -> np.ndarray:
         """(G'VG + W)^-1 (G'V r + z) for r (N, p) and z (N, m) or None -> (N, m); r (N,) for
         a single-channel model returns (N,)."""
-        r2, was_1d = _as2d(r)
+        r2, was_1d = as2d(r)
         rs = self._split(r2, "p")
-        zs = [None] * len(rs) if z is None else self._split(_as2d(z)[0], "m")
+        zs = [None] * len(rs) if z is None else self._split(as2d(z)[0], "m")
         if self.method == "banded":
             out = [s.solve(ri, zi) for s, ri, zi in zip(self._solvers, rs, zs, strict=True)]
         else:
@@ -197,7 +197,7 @@ class NormOptimalILC:
                 du = solver.solve(rr, zz)
                 out.extend((i, du[:, j]) for j, i in enumerate(idx))
             out = [du for _, du in sorted(out, key=lambda t: t[0])]
-        return _restore(np.concatenate(out, axis=1), was_1d)
+        return restore(np.concatenate(out, axis=1), was_1d)
 
     def learn(self, e) -> np.ndarray:
         """L e, the input step that minimises the model-predicted next error."""
@@ -210,15 +210,15 @@ class NormOptimalILC:
 
     def simulate(self, u) -> np.ndarray:
         """The model's output G u (N, p) for u (N, m)."""
-        u2, was_1d = _as2d(u)
+        u2, was_1d = as2d(u)
         ys = [b.simulate(ui) for b, ui in zip(self.blocks, self._split(u2, "m"), strict=True)]
-        return _restore(np.concatenate(ys, axis=1), was_1d)
+        return restore(np.concatenate(ys, axis=1), was_1d)
 
     def adjoint(self, y) -> np.ndarray:
         """G' y (N, m) for y (N, p)."""
-        y2, was_1d = _as2d(y)
+        y2, was_1d = as2d(y)
         us = [b.adjoint(yi) for b, yi in zip(self.blocks, self._split(y2, "p"), strict=True)]
-        return _restore(np.concatenate(us, axis=1), was_1d)
+        return restore(np.concatenate(us, axis=1), was_1d)
 
     def lifted(self) -> np.ndarray:
         """Dense lifted G (N p, N m), time-major (small N only)."""
@@ -252,8 +252,8 @@ def norm_optimal(model, V=1.0, W=0.5, method: str = "auto") -> NormOptimalILC:
     if method not in ("banded", "riccati"):
         raise ValueError(f"method must be 'auto', 'banded' or 'riccati', got {method!r}")
     p, m = sum(b.p for b in blocks), sum(b.m for b in blocks)
-    v = _weights(V, N, p, "V", strict=method == "banded")
-    w = _weights(W, N, m, "W", strict=True)
+    v = time_weights(V, N, p, "V", strict=method == "banded")
+    w = time_weights(W, N, m, "W", strict=True)
     tmp = NormOptimalILC(blocks, v, w, method)
     vs, ws = tmp._split(v, "p"), tmp._split(w, "m")
     if method == "banded":
