@@ -935,3 +935,31 @@ def test_selection_drops_an_effect_the_data_no_longer_need(monkeypatch):
         monkeypatch.setattr(refit, "diagnose", fake_ranked)
         res = refit.select_effects(None, None, None, base, program=object(), measurement=object())
         assert res.added == ((A, C, f"drop {A}") if swapped else (A,))
+
+    # A rival found only in the ranking of the model without the effect: A, proposed
+    # first, takes up what C stands for, and C trails it by 35 there (not tried before);
+    # with B added, the model without A ranks C first, C in A's place lowers the BIC
+    # (40 -> 30), and B, still needed (45 without it), stays.
+    table = {
+        frozenset(): (True, A, 100.0),
+        frozenset({A}): (True, B, 60.0),
+        frozenset({A, B}): (False, None, 40.0),
+        frozenset({B}): (True, A, 70.0),
+        frozenset({A, B, C}): (False, None, 35.0),  # the swap's first step adds C
+        frozenset({B, C}): (False, None, 30.0),
+        frozenset({C}): (True, B, 45.0),
+    }
+    rankings = {
+        frozenset(): (NS(name=A, bic=50.0), NS(name=C, bic=85.0)),
+        frozenset({B}): (NS(name=C, bic=20.0), NS(name=A, bic=30.0)),
+    }
+
+    def fake_without(part, cell, points, model, **kw):
+        d = fake(part, cell, points, model, **kw)
+        extra = frozenset(model.effects) - frozenset(base.effects)
+        return dataclasses.replace(d, candidates=rankings.get(extra, ()))
+
+    monkeypatch.setattr(refit, "diagnose", fake_without)
+    res = refit.select_effects(None, None, None, base, program=object(), measurement=object())
+    assert res.added == (A, B, C, f"drop {A}")
+    assert set(res.steps[-1].model.effects) - set(base.effects) == {B, C}
