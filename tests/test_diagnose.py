@@ -963,3 +963,29 @@ def test_selection_drops_an_effect_the_data_no_longer_need(monkeypatch):
     res = refit.select_effects(None, None, None, base, program=object(), measurement=object())
     assert res.added == (A, B, C, f"drop {A}")
     assert set(res.steps[-1].model.effects) - set(base.effects) == {B, C}
+
+    # Two in the place of one: A, proposed first, reaches the floor; its rival C alone
+    # does worse in its place (70 against 60), but the model with C in A's place ranks D
+    # first, and C with D beside it does better (50): both are added and A dropped. With
+    # C and D at 65, nothing is swapped.
+    D = "ThermalDrift"
+    for cd_bic, swapped in ((50.0, True), (65.0, False)):
+        table = {
+            frozenset(): (True, A, 100.0),
+            frozenset({A}): (False, None, 60.0),
+            frozenset({C}): (True, D, 70.0),
+            frozenset({A, C}): (False, None, 62.0),
+            frozenset({A, C, D}): (False, None, cd_bic + 2.0),
+            frozenset({C, D}): (False, None, cd_bic),
+            frozenset({D}): (True, C, 80.0),
+        }
+        rankings = {
+            frozenset(): (
+                NS(name=A, bic=50.0, delta_bic=-50.0),
+                NS(name=C, bic=55.0, delta_bic=-45.0),
+            ),
+            frozenset({C}): (NS(name=D, bic=50.0, delta_bic=-20.0),),
+        }
+        monkeypatch.setattr(refit, "diagnose", fake_without)
+        res = refit.select_effects(None, None, None, base, program=object(), measurement=object())
+        assert res.added == ((A, C, D, f"drop {A}") if swapped else (A,))

@@ -179,14 +179,15 @@ def select_effects(part, cell, points, model: Model, *, max_steps: int = SELECT_
             start = _fitted_start(last, exclude=earlier)
             less = current.without_effect(earlier)
             without[earlier] = diagnose(part, cell, points, less, start=start, **ranking)
-        swap = _best_swap(part, cell, points, last, (added, proposed_at, dropped, without), quick)
+        path = (added, proposed_at, dropped, without)
+        swap = _best_swap(part, cell, points, last, path, quick, ranking)
         if swap is None:
             break
         swaps += 1
-        earlier, rival = swap
-        where = without[earlier]
-        start = {**_fitted_start(steps[-1], exclude=earlier), **(where.start_for(rival) or {})}
-        add(rival, where, start)
+        earlier, chosen = swap
+        for rival, where in chosen:
+            start = {**_fitted_start(steps[-1], exclude=earlier), **(where.start_for(rival) or {})}
+            add(rival, where, start)
         drop(earlier, _fitted_start(steps[-1], exclude=earlier))
         backward()
     rivals = _rivals(current, proposed_at, dropped)
@@ -196,6 +197,7 @@ def select_effects(part, cell, points, model: Model, *, max_steps: int = SELECT_
 
 
 SWAP_RIVALS = 3  # rivals tried in an added effect's place at most
+SWAP_NEXT = 2  # candidates tried beside a rival in an added effect's place
 
 
 def swap_rivals(d: Diagnosis, name: str, most: int = SWAP_RIVALS) -> list[str]:
@@ -212,12 +214,18 @@ def swap_rivals(d: Diagnosis, name: str, most: int = SWAP_RIVALS) -> list[str]:
     ][:most]
 
 
-def _best_swap(part, cell, points, last: Diagnosis, path, quick):
-    """(effect, rival) whose swap lowers the BIC of ``last`` (the current model's
-    diagnosis) the most; ``path`` = (the added effects, {effect: the diagnosis that proposed
-    it}, the dropped effects, {effect: the ranking of the model without it}); the rivals
-    those of either ranking, each refitted from the model's fit less the effect and from
-    its own fit in the model without it; None when none does."""
+def _best_swap(part, cell, points, last: Diagnosis, path, quick, ranking):
+    """(effect, ((rival, ranking),) or ((rival, ranking), (next, ranking))) whose swap
+    lowers the BIC of ``last`` (the current model's diagnosis) the most, each effect with
+    the ranking it was taken from; None when none does. ``path`` = (the added effects,
+    {effect: the diagnosis that proposed it}, the dropped effects, {effect: the ranking of
+    the model without it}); the rivals those of either ranking, each refitted from the
+    model's fit less the effect and from its own fit in the model without it; with each
+    rival in place, the first ``SWAP_NEXT`` of that model's ranking are tried beside it
+    too (an effect added first can stand for two others each of which alone fits worse
+    than it: a tool frame for a drift's steady offset and a runout's radius change, the
+    runout not among its rivals at all). ``quick`` and ``ranking``: the keywords of a fit
+    alone and of a linearised ranking."""
     added, proposed_at, dropped, without = path
     current = last.model
     tries = [
@@ -239,9 +247,20 @@ def _best_swap(part, cell, points, last: Diagnosis, path, quick):
             rival, settings=where.settings_for(rival)
         )
         start = {**_fitted_start(last, exclude=earlier), **(where.start_for(rival) or {})}
-        b = diagnose(part, cell, points, model, start=start, **quick).bic
-        if b < best_bic:
-            best, best_bic = (earlier, rival), b
+        swapped = diagnose(part, cell, points, model, start=start, **ranking)
+        if swapped.bic < best_bic:
+            best, best_bic = (earlier, ((rival, where),)), swapped.bic
+        nexts = [
+            c.name
+            for c in swapped.candidates
+            if c.delta_bic < 0 and c.name not in (earlier, *dropped)
+        ][:SWAP_NEXT]
+        for name in nexts:
+            pair = model.with_effect(name, settings=swapped.settings_for(name))
+            begin = {**_fitted_start(swapped, exclude=""), **(swapped.start_for(name) or {})}
+            b = diagnose(part, cell, points, pair, start=begin, **quick).bic
+            if b < best_bic:
+                best, best_bic = (earlier, ((rival, where), (name, swapped))), b
     return best
 
 
