@@ -49,6 +49,7 @@ __all__ = [
     "expand_inputs",
     "folder_names",
     "run_batch",
+    "run_pool",
 ]
 
 SUMMARY_COLUMNS = (
@@ -233,10 +234,6 @@ def _nominal(part, cell):
     return _NOMINAL[key]
 
 
-def _work(args):
-    return compensate_file(*args)
-
-
 def _init_pool_worker(parent_pid: int, threads: int) -> None:
     """A batch worker: :func:`init_worker`, and its share of the cores for the threads of
     the array work (``ROBOMILL_THREADS``)."""
@@ -244,10 +241,11 @@ def _init_pool_worker(parent_pid: int, threads: int) -> None:
     init_worker(parent_pid)
 
 
-def _work_in_worker(args, rule):
-    """A task in a worker process, under the parent's output-folder rule if it had one."""
+def _work_in_worker(fn, args, rule):
+    """``fn(*args)`` in a worker process, under the parent's output-folder rule if it had
+    one."""
     with rule if rule is not None else contextlib.nullcontext():
-        return run_in_worker(_work, args)
+        return run_in_worker(fn, *args)
 
 
 @dataclass(frozen=True)
@@ -319,9 +317,9 @@ def run_batch(
         try:
             if jobs <= 1 or len(tasks) <= 1:
                 for i, t in enumerate(tasks):
-                    finished(i, _work(t))
+                    finished(i, compensate_file(*t))
             else:
-                _run_pool(tasks, min(jobs, len(tasks), os.cpu_count() or 1), finished)
+                run_pool(compensate_file, tasks, jobs, finished)
         except Interrupted as exc:
             for i, t in enumerate(tasks):  # a record written just before the stop counts
                 if rows[i] is None:
@@ -338,12 +336,17 @@ def run_batch(
     return _write_summary(out, rows)
 
 
-def _run_pool(tasks: list, workers: int, finished: Callable[[int, dict], None]) -> None:
-    """``tasks`` in ``workers`` processes, ``finished(index, row)`` as each ends; on any
-    exception (an interrupt) the workers are stopped before it propagates."""
+def run_pool(fn: Callable, tasks: list, jobs: int, finished: Callable[[int, object], None]) -> None:
+    """``fn(*task)`` for each of ``tasks`` (tuples) in at most ``jobs`` worker processes
+    (fresh interpreters, each with its share of the cores' threads; ``fn`` a module-level
+    function), ``finished(index, result)`` in the parent as each ends. On any exception
+    (an interrupt, a task's own) the workers are stopped before it propagates. The batch's
+    pool, also for other many-job work (``robomill reproduce``)."""
     import multiprocessing
 
     from cam import outdir
+
+    workers = max(1, min(jobs, len(tasks), os.cpu_count() or 1))
 
     # Fresh interpreters: forking a process that holds BLAS and Pinocchio threads can
     # hang; spawn costs an import per worker instead.
@@ -358,7 +361,7 @@ def _run_pool(tasks: list, workers: int, finished: Callable[[int, dict], None]) 
     rule = outdir.active()
     futures: dict = {}
     try:
-        futures = {pool.submit(_work_in_worker, t, rule): i for i, t in enumerate(tasks)}
+        futures = {pool.submit(_work_in_worker, fn, t, rule): i for i, t in enumerate(tasks)}
         for fut in as_completed(futures):
             finished(futures[fut], fut.result())
     except BaseException:

@@ -147,3 +147,34 @@ def test_bad_robot_files(tmp_path, old, new, needle):
     with pytest.raises(InputFileError, match=re.escape(needle)) as info:
         load_robot(path)
     assert str(path) in str(info.value)
+
+
+def _mh50_reference(q: np.ndarray) -> np.ndarray:
+    """FK of the MH50 chain as ROS-Industrial's mh50_macro.xacro writes it (joint origins
+    m, axes), composed here with Rodrigues' formula, independent of Pinocchio; flange
+    0.175 m along link 6's x, z out of it."""
+    origins = [(0, 0, 0.540), (0.145, 0, 0), (0, 0, 0.870), (1.025, 0, 0.210), (0, 0, 0), (0, 0, 0)]
+    axes = [(0, 0, 1), (0, 1, 0), (0, -1, 0), (-1, 0, 0), (0, -1, 0), (-1, 0, 0)]
+    T = np.eye(4)
+    for o, a, qi in zip(origins, axes, q, strict=True):
+        k = np.array(a, float)
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + math.sin(qi) * K + (1 - math.cos(qi)) * K @ K
+        step = np.eye(4)
+        step[:3, 3], step[:3, :3] = o, R
+        T = T @ step
+    F = np.eye(4)
+    F[:3, 3] = (0.175, 0, 0)
+    F[:3, :3] = pin.rpy.rpyToMatrix(math.pi, -math.pi / 2, 0)
+    return T @ F
+
+
+def test_mh80_fk_matches_the_mh50_chain_it_is_estimated_from(rng):
+    robot = load_robot(ROOT / "samples" / "robots" / "yaskawa-mh80.toml")
+    Q = rng.uniform(robot.lower, robot.upper, (500, 6))
+    T = robot.fk_many(Q)
+    ref = np.array([_mh50_reference(q) for q in Q])
+    np.testing.assert_allclose(T[:, :3, :3], ref[:, :3, :3], atol=1e-6)
+    np.testing.assert_allclose(T[:, :3, 3] / 1000.0, ref[:, :3, 3], atol=1e-9)
+    # The reach the MH50 and MH80 are sold with: 2.061 m from axis 1 to the wrist point.
+    assert 0.145 + 0.870 + math.hypot(1.025, 0.210) == pytest.approx(2.061, abs=5e-4)

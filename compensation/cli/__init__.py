@@ -7,7 +7,8 @@ One module per command family: :mod:`~compensation.cli.parts` (part-info, toolpa
 program), :mod:`~compensation.cli.simulate` (simulate, loop, demo),
 :mod:`~compensation.cli.measure` (measure-report, compensate),
 :mod:`~compensation.cli.diagnose`, :mod:`~compensation.cli.ilc`,
-:mod:`~compensation.cli.track`, and ``ui`` in :mod:`web.cli`; the shared options in
+:mod:`~compensation.cli.track`, :mod:`~compensation.cli.reproduce`, and ``ui`` in
+:mod:`web.cli`; the shared options in
 :mod:`~compensation.cli.options`. :data:`COMMANDS` names them, so a command's module (and
 numpy, scipy, pinocchio ...) is imported only when that command runs, and
 ``robomill --help`` starts at once. The commands' helpers are importable from here too,
@@ -70,6 +71,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "program": (
         "compensation.cli.parts:program",
         "Turn a part's tool path into a robot program (IK, timing, exports, reachability).",
+    ),
+    "reproduce": (
+        "compensation.cli.reproduce:reproduce",
+        "Reproduce a source paper's experiment in its own set-up: the paper's method beside "
+        "robomill's in the same seeded worlds, against the paper's figures.",
     ),
     "simulate": (
         "compensation.cli.simulate:simulate",

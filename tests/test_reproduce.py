@@ -1,0 +1,212 @@
+"""robomill reproduce: paper files, the statistics over seeds, the worker pool, the load test
+and the xiong2020 reproduction on two seeds."""
+
+from __future__ import annotations
+
+import json
+import math
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from cam.errors import InputFileError
+from compensation.reproduce import interval, load_paper, summarise
+from compensation.reproduce.paper import Figure, Paper
+
+ROOT = Path(__file__).resolve().parents[1]
+XIONG = ROOT / "samples" / "papers" / "xiong2020" / "paper.toml"
+
+HEAD = """format = "robomill-paper"
+version = 1
+name = "t"
+title = "a test"
+source = "nowhere"
+method = "xiong2020"
+"""
+
+
+def _write(tmp_path: Path, body: str) -> Path:
+    p = tmp_path / "paper.toml"
+    p.write_text(HEAD + textwrap.dedent(body))
+    return p
+
+
+def test_every_sample_paper_file_reads():
+    papers = sorted((ROOT / "samples" / "papers").glob("*/paper.toml"))
+    assert papers
+    for p in papers:
+        paper = load_paper(p)
+        assert paper.figures and all(f.source for f in paper.figures)
+        assert all(f.is_file() for f in paper.files.values())
+
+
+@pytest.mark.parametrize(
+    "body, field, line",
+    [
+        ('[[figure]]\nkey = "a"\nlabel = "A"\nsource = "T1"\n', "figure[0]", 7),
+        (
+            '[[figure]]\nkey = "a"\nlabel = "A"\nsource = "T1"\nvalue = 1.0\nholds = true\n',
+            "figure[0]",
+            7,
+        ),
+        ('[[figure]]\nkey = "a"\nlabel = "A"\nsource = "T1"\nvalue = "x"\n', "figure[0].value", 11),
+        (
+            '[[figure]]\nkey = "a"\nlabel = "A"\nsource = "T1"\nvalue = 1\ncolour = 2\n',
+            "figure[0].colour",
+            12,
+        ),
+        (
+            '[setup]\npart = "nope.toml"\n'
+            '[[figure]]\nkey = "a"\nlabel = "A"\nsource = "T"\nvalue = 1\n',
+            "setup.part",
+            8,
+        ),
+        ('seeds = 0\n[[figure]]\nkey = "a"\nlabel = "A"\nsource = "T"\nvalue = 1\n', "seeds", 7),
+        ("", "figure", None),
+    ],
+)
+def test_bad_paper_files_name_the_field_and_line(tmp_path, body, field, line):
+    with pytest.raises(InputFileError) as exc:
+        load_paper(_write(tmp_path, body))
+    assert exc.value.field == field
+    assert exc.value.line == line
+
+
+def test_the_interval_is_the_t_interval_and_wilsons_for_shares():
+    rng = np.random.default_rng(3)
+    x = rng.normal(2.0, 0.5, 10)
+    m, lo, hi = interval(list(x))
+    ref = stats.t.interval(0.95, 9, loc=x.mean(), scale=stats.sem(x))
+    assert m == pytest.approx(x.mean()) and (lo, hi) == pytest.approx(ref)
+    flags = [True] * 7 + [False] * 3
+    p, lo, hi = interval(flags)
+    ci = stats.binomtest(7, 10).proportion_ci(0.95, method="wilson")
+    assert p == 0.7 and (lo, hi) == pytest.approx((ci.low, ci.high))
+    assert interval([1.5]) == (1.5, 1.5, 1.5)
+    assert all(math.isnan(v) for v in interval([None, None]))
+
+
+def test_summary_reproduced_within_15_percent_and_stated_results():
+    paper = Paper(
+        "t",
+        "t",
+        "s",
+        "xiong2020",
+        2,
+        {},
+        {},
+        (Figure("a", "A", 1.0, "mm", "T1"), Figure("b", "B", None, "", "T2", holds=False)),
+        Path("paper.toml"),
+    )
+    rows = [
+        {"seed": 0, "figures": {"a": [1.10, 0.5], "b": [False, True]}},
+        {"seed": 1, "figures": {"a": [1.12, 0.3], "b": [False, True]}},
+        {"seed": 2, "error": "boom"},
+    ]
+    a, b = summarise(paper, rows)
+    assert a["paper_method"][0] == pytest.approx(1.11) and a["reproduced"]
+    assert a["ratio"] == pytest.approx(0.4 / 1.11) and a["seeds"] == 2
+    assert b["paper_method"][0] == 0.0 and b["robomill"][0] == 1.0 and b["reproduced"]
+    rows[1]["figures"]["a"][0] = 1.3  # mean 1.2: 20 % off
+    assert not summarise(paper, rows)[0]["reproduced"]
+
+
+def _square(x: float, k: int) -> dict:
+    return {"x": x * x + k}
+
+
+def test_the_pool_runs_any_function_and_keeps_the_order():
+    from compensation.batch import run_pool
+
+    got = {}
+    run_pool(_square, [(float(i), 1) for i in range(5)], 2, lambda i, r: got.__setitem__(i, r))
+    assert [got[i]["x"] for i in range(5)] == [i * i + 1 for i in range(5)]
+
+
+def _cell_and_program(cell_file):
+    from cam.part import load_part
+    from robotprog.ik import load_cell_for_part
+    from robotprog.program import nominal_program
+
+    part = load_part(ROOT / "samples" / "xiong2020-blade" / "part.toml")
+    cell = load_cell_for_part(cell_file, part)
+    return part, cell, nominal_program(part, cell)
+
+
+def test_load_point_jacobian_against_finite_differences():
+    from compensation.sim.loadtest import tip_jacobians
+
+    _, cell, prog = _cell_and_program(ROOT / "samples" / "papers" / "xiong2020" / "cell.toml")
+    q0 = prog.q[len(prog.q) // 2]
+    J, _ = tip_jacobians(cell, q0[None])
+    h = 1e-6
+    for i in range(6):
+        dq = np.zeros(6)
+        dq[i] = h
+        _, p1 = tip_jacobians(cell, (q0 + dq)[None])
+        _, p0 = tip_jacobians(cell, (q0 - dq)[None])
+        assert np.allclose((p1 - p0)[0] / (2 * h), J[0, :, i], atol=1e-3)
+
+
+def test_the_load_test_recovers_the_worlds_compliance_inside_its_interval():
+    from compensation.sim.loadtest import load_test, load_test_poses
+    from compensation.sim.world import load_world
+
+    part, cell, prog = _cell_and_program(ROOT / "samples" / "papers" / "xiong2020" / "cell.toml")
+    world = load_world(ROOT / "samples" / "papers" / "xiong2020" / "world.toml", part)
+    true = 1.28e-6
+    inside, n = 0, 0
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        lt = load_test(cell, world, load_test_poses(prog.q[900], 12, 30.0, rng), seed=seed)
+        # The last joint's axis runs through the tip: no force loads it.
+        assert not lt.identified[5] and lt.c[5] == pytest.approx(1 / 5.63e6)
+        sd = np.sqrt(np.diag(lt.covariance))[:5]
+        inside += int(np.sum(np.abs(lt.c[:5] - true) < 1.96 * sd))
+        n += 5
+        assert lt.residual_rms == pytest.approx(lt.sigma, rel=0.3)
+    assert inside / n == pytest.approx(0.95, abs=0.06)
+
+
+def _quick_paper(tmp_path: Path) -> Path:
+    """The xiong2020 paper file with a short loop (one compensation, no floor runs): the
+    test's copy, its setup files absolute."""
+    text = XIONG.read_text()
+    for rel in ("../../xiong2020-blade/part.toml", "cell.toml", "world.toml", "model.toml"):
+        text = text.replace(f'"{rel}"', f'"{(XIONG.parent / rel).resolve()}"')
+    text = text.replace("loop_iterations = 3", "loop_iterations = 1")
+    text = text.replace("floor_runs = 4", "floor_runs = 0")
+    text = text.replace("load_test_poses = 12", "load_test_poses = 6")
+    p = tmp_path / "paper.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.slow
+def test_xiong2020_on_two_seeds_through_the_cli(tmp_path):
+    from click.testing import CliRunner
+
+    from compensation.cli import main
+
+    paper = _quick_paper(tmp_path)
+    res = CliRunner().invoke(
+        main, ["reproduce", str(paper), "--seeds", "2", "--jobs", "2", "-o", str(tmp_path / "o")]
+    )
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "o" / "xiong2020" / "reproduce.json").read_text())
+    assert [r["seed"] for r in doc["seeds"]] == [0, 1]
+    for r in doc["seeds"]:
+        f = r["figures"]
+        # Both methods cut the same first part (the same seed): the same "before".
+        assert f["before_mean_mm"][0] == pytest.approx(f["before_mean_mm"][1])
+        assert 0 < f["after_mean_mm"][0] < f["before_mean_mm"][0]
+        assert 0 < f["after_mean_mm"][1] < f["before_mean_mm"][1]
+    assert (tmp_path / "o" / "xiong2020" / "reproduce.png").stat().st_size > 1000
+    md = (tmp_path / "o" / "xiong2020" / "reproduce.md").read_text()
+    assert "| mean \\|e\\| before | 0.3555 mm |" in md  # the label's bars escaped
+    # Seeds are worlds of their own: the two differ.
+    a, b = (r["figures"]["before_mean_mm"][0] for r in doc["seeds"])
+    assert a != b
