@@ -2,7 +2,9 @@
 
 A dexel is a segment along the design surface's outward normal at a grid point p:
 x(s) = p + s n for s in [-depth, allowance]; the stock before finishing fills it up to the
-allowance (the radial depth of the finishing cut). Each tool pose, a solid finite cylinder
+allowance (the radial depth of the finishing cut; or, for a recut of a machined surface,
+per dexel the error that cut left, so that only what stands above it is cut again). Each
+tool pose, a solid finite cylinder
 (tip, unit axis towards the spindle, radius, flute length), removes the interval of every
 dexel it crosses. The machined surface along a dexel is the top of the material still
 joined to the part below it: h = min(allowance, the lowest entry point of any cut), clipped
@@ -63,7 +65,8 @@ def dexel_cylinder_entry(
 class CutResult:
     """Machined surface on a dexel grid: u (n_u,), v (n_v,); points, normals (n, 3) of the
     design surface (u-major); error (n,) mm, + undercut / - gouge; cut (n,) whether any
-    pose reached the dexel; allowance and depth of the dexels, mm."""
+    pose reached the dexel; allowance (a number, or (n,) per dexel for a recut) and depth
+    of the dexels, mm."""
 
     u: np.ndarray
     v: np.ndarray
@@ -71,7 +74,7 @@ class CutResult:
     normals: np.ndarray
     error: np.ndarray
     cut: np.ndarray
-    allowance: float
+    allowance: float | np.ndarray
     depth: float
 
     @property
@@ -106,7 +109,7 @@ def simulate_cut(
     flute_length: float,
     *,
     grid: tuple[int, int] = (200, 30),
-    allowance: float = 0.3,
+    allowance: float | np.ndarray = 0.3,
     depth: float = 1.0,
     cull: bool = True,
     chunk: int = 2000,
@@ -114,6 +117,9 @@ def simulate_cut(
 ) -> CutResult:
     """Machine the stock (design surface + ``allowance``) with tool poses (tips, axes :
     (m, 3), part frame; radius scalar or (m,) for worn or running-out tools, mm).
+    ``allowance`` (n_u * n_v,) instead of a number: the stock per dexel (u-major), the
+    surface an earlier cut on the same grid left (its ``error``): a recut in the same
+    clamping removes only what stands above it (``method="exact"`` only).
 
     Culling (exact): a dexel, within half its length H of its midpoint, can only meet a
     cylinder whose axis passes within R + H of that midpoint; with axis samples spaced h,
@@ -134,6 +140,12 @@ def simulate_cut(
     N = np.cross(d.Su, d.Sv) * design.outward
     N /= np.linalg.norm(N, axis=1, keepdims=True)
     entry = np.full(len(P), np.inf)
+    stock = np.asarray(allowance, float)
+    if stock.ndim and stock.shape != (len(P),):
+        raise ValueError(f"allowance per dexel must have shape ({len(P)},), got {stock.shape}")
+    if stock.ndim and method != "exact":
+        raise ValueError("a per-dexel allowance (a recut) needs method='exact'")
+    top = np.broadcast_to(stock, (len(P),))  # the stock's top per dexel
     if method == "window":
         entry = _window_entries(P, N, tips, axes, R, L, allowance, depth, grid=tuple(grid))
     elif method != "exact":
@@ -149,18 +161,19 @@ def simulate_cut(
                 R[None],
                 L,
             )
-            s = np.where(s <= allowance, s, np.inf)  # entries above the stock cut nothing
+            # entries above the stock cut nothing
+            s = np.where(s <= top[lo : lo + batch, None], s, np.inf)
             entry[lo : lo + batch] = s.min(axis=1)
     else:
-        half = (allowance + depth) / 2
-        mid = P + (allowance - half) * N
+        half = (top + depth) / 2
+        mid = P + (top - half)[:, None] * N
         h = min(R.min() / 2, L / 4)
         n_s = int(np.ceil(L / h)) + 1
         sl = np.linspace(0.0, L, n_s)
         step = sl[1] - sl[0]
         samples = (tips[:, None, :] + sl[None, :, None] * axes[:, None, :]).reshape(-1, 3)
         tree = cKDTree(samples)
-        reach = R.max() + half + step / 2 + 1e-9
+        reach = R.max() + half.max() + step / 2 + 1e-9
         # About three axis samples of a pose lie within reach of a dexel, and the entry
         # depends on the pose only: a (rows, m) mask keeps one pair per (dexel, pose).
         rows = max(1, min(chunk, _MASK_CELLS // max(m, 1)))
@@ -175,11 +188,12 @@ def simulate_cut(
                 continue
             g = lo + i
             s = dexel_cylinder_entry(P[g], N[g], tips[j], axes[j], R[j], L)
-            s = np.where(s <= allowance, s, np.inf)
+            s = np.where(s <= top[g], s, np.inf)
             first = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
             entry[g[first]] = np.minimum.reduceat(s, first)
-    error = np.clip(np.minimum(entry, allowance), -depth, allowance)
-    return CutResult(u, v, P, N, error, np.isfinite(entry), float(allowance), float(depth))
+    error = np.clip(np.minimum(entry, top), -depth, np.maximum(top, -depth))
+    kept = float(stock) if not stock.ndim else stock.copy()
+    return CutResult(u, v, P, N, error, np.isfinite(entry), kept, float(depth))
 
 
 def _window_entries(

@@ -27,8 +27,10 @@ __all__ = [
     "History",
     "compose_poses",
     "execute",
+    "nominal_engagement",
     "program_cut_length",
     "still_context",
+    "stock_along",
     "thermal_state",
 ]
 
@@ -175,13 +177,24 @@ class Execution:
 
 # Memoised: every execution of a program and every cut length asks for it again (65 times
 # in one suggestion's 20 simulations, 56 ms each; a hit costs 0.6 ms).
+def stock_along(stock, u: np.ndarray) -> np.ndarray:
+    """(N,) mm: the material a recut meets above the design surface at foot parameters u
+    (N,): the error an earlier cut ``stock`` (a :class:`cam.cutsim.CutResult`) left, its
+    mean over the ruling (the cutter's whole flank is in contact), linear in u between
+    its dexel columns."""
+    grid = np.asarray(stock.error, float).reshape(stock.u.size, stock.v.size)
+    return np.interp(np.asarray(u, float), stock.u, grid.mean(axis=1))
+
+
 @memoized()
-def nominal_engagement(program, part) -> Engagement:
+def nominal_engagement(program, part, stock=None) -> Engagement:
     """Engagement of the commanded path: on cutting samples the radial depth is the part
     file's allowance less the offset of the cutter's side from the design surface at the
     middle of the contact (so a compensated path, moved into or out of the material, cuts
     deeper or shallower), the full ruling as axial depth, feed and material directions
-    from the path and the design surface."""
+    from the path and the design surface. ``stock``: the cut a recut in the same clamping
+    starts from (a :class:`cam.cutsim.CutResult`): the allowance is then what that cut
+    left (:func:`stock_along`) instead of the part file's."""
     from cam.distance import signed_distance
 
     T = program.tcp_path()
@@ -207,7 +220,8 @@ def nominal_engagement(program, part) -> Engagement:
     fz = program.feed / (rev * part.tool.flutes)
     height = np.minimum(tip_to_edge + axial / 2, part.tool.flute_length)
     side = signed_distance(part.surface, tip + height[:, None] * k_up).signed - part.tool.radius
-    commanded = np.where(cutting, part.cutting.radial_depth - np.nan_to_num(side), np.nan)
+    allowance = part.cutting.radial_depth if stock is None else stock_along(stock, fp.u)
+    commanded = np.where(cutting, allowance - np.nan_to_num(side), np.nan)
     return Engagement(
         radial_depth=np.where(cutting, np.clip(commanded, 0.0, 2 * part.tool.radius), 0.0),
         axial_depth=np.where(cutting, axial, 0.0),
@@ -242,6 +256,7 @@ def execute(
     tol: float = 1e-7,
     arm=None,
     history: History | None = None,
+    stock=None,
 ) -> Execution:
     """Run ``program`` for ``part`` with ``effects`` (in the order given for tool-pose
     effects). ``arm``: a model of the arm's own motion, called as arm(ctx) with the wrench
@@ -249,10 +264,11 @@ def execute(
     (the dynamic model of :mod:`robotprog.dynamics`); tool-pose effects compose on them.
     None: the nominal poses (a rigid, perfectly controlled arm). ``history``: what the
     cell did before (heat, the cutter's earlier cut length; default a cold cell and a new
-    cutter). Raises ValueError for an effect of an unknown stage."""
+    cutter). ``stock``: the earlier cut a recut of the same part starts from
+    (:func:`nominal_engagement`). Raises ValueError for an effect of an unknown stage."""
     T_nom = program.tcp_path()
     tip = T_nom[:, :3, 3]
-    eng0 = nominal_engagement(program, part)
+    eng0 = nominal_engagement(program, part, stock)
     before = 0.0 if history is None else history.cut_length
     cut_length = before + _cut_length(tip, eng0)
     cutting = np.isfinite(eng0.commanded_depth)  # on the part, whatever the depth

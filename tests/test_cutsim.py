@@ -140,3 +140,27 @@ def test_window_search_falls_back_where_the_seed_is_wrong():
     np.testing.assert_allclose(
         np.clip(np.minimum(entry, 0.3), -1.0, 0.3), exact.error[perm], rtol=0, atol=1e-12
     )
+
+
+def test_a_recut_removes_only_what_stands_above_the_earlier_cut():
+    # On the cylinder section (closed form above): a first cut at 44.9 mm from the axis
+    # leaves r = 39.9 mm where it passed; recut from that surface, a cutter further out
+    # (45.1 mm: it reaches r = 40.1 only) removes nothing more, one further in (44.8 mm)
+    # leaves what a single cut of it from the fresh stock leaves wherever it reaches
+    # below the first cut, and the first cut's surface elsewhere.
+    part = load_part(CYLINDER)
+    th = np.radians(75.0)
+    axis = np.array([[0, 0, 1.0]])
+
+    def cut(c, allowance=0.3):
+        tip = np.array([[c * np.cos(th), c * np.sin(th), -22.0]])
+        return simulate_cut(part.surface, tip, axis, 5.0, 25.0, grid=(181, 5), allowance=allowance)
+
+    first = cut(44.9)
+    np.testing.assert_allclose(cut(45.1, first.error).error, first.error, atol=1e-12)
+    deeper, alone = cut(44.8, first.error), cut(44.8)
+    np.testing.assert_allclose(deeper.error, np.minimum(first.error, alone.error), atol=1e-12)
+    assert deeper.error.min() == pytest.approx(-0.2, abs=1e-9)
+    np.testing.assert_array_equal(deeper.allowance, first.error)
+    with pytest.raises(ValueError, match="shape"):
+        cut(44.8, first.error[:-1])

@@ -172,3 +172,35 @@ def test_an_earlier_cut_length_wears_the_tool_on(setup):
     worn = execute(prog, part, [wear], history=History(cut_length=2000.0))
     # 2 m more of cut at 0.05 mm/m: 0.1 mm less radius everywhere.
     np.testing.assert_allclose(fresh.radius - worn.radius, 0.1, atol=1e-12)
+
+
+def test_a_recut_meets_the_material_the_earlier_cut_left(setup):
+    # The stock a recut starts from sets its commanded depth: an earlier cut that left
+    # 0.3 mm everywhere gives the part file's engagement, one that left 0.5 mm one 0.2 mm
+    # deeper on every cutting sample, and the deeper cut pushes the cutter off further.
+    import dataclasses
+
+    from robotprog.execution import nominal_engagement
+
+    part, prog = setup
+    fresh = simulate_cut(
+        part.surface,
+        np.array([[1e4, 0, 0]]),
+        np.array([[0, 0, 1.0]]),
+        5.0,
+        22.0,
+        grid=(40, 7),
+        allowance=0.3,
+    )
+    left = dataclasses.replace(fresh, error=np.full_like(fresh.error, 0.5))
+    e0, e3, e5 = (nominal_engagement(prog, part, s) for s in (None, fresh, left))
+    cutting = np.isfinite(e0.commanded_depth)
+    np.testing.assert_allclose(e3.commanded_depth[cutting], e0.commanded_depth[cutting])
+    np.testing.assert_allclose(e5.commanded_depth[cutting] - e0.commanded_depth[cutting], 0.2)
+    effects = [CuttingForce.from_material(part.material), JointCompliance(**C)]
+    d3 = execute(prog, part, effects, stock=fresh).wrench[:, :3]
+    d5 = execute(prog, part, effects, stock=left).wrench[:, :3]
+    assert (
+        np.linalg.norm(d5[cutting], axis=1).mean()
+        > 1.3 * np.linalg.norm(d3[cutting], axis=1).mean()
+    )

@@ -202,7 +202,10 @@ def test_xiong2020_on_two_seeds_through_the_cli(tmp_path):
         f = r["figures"]
         # Both methods cut the same first part (the same seed): the same "before".
         assert f["before_mean_mm"][0] == pytest.approx(f["before_mean_mm"][1])
-        assert 0 < f["after_mean_mm"][0] < f["before_mean_mm"][0]
+        assert f["before_max_mm"][0] == pytest.approx(f["before_max_mm"][1])
+        # The paper's compensation cut happened (a recut in situ changes the surface);
+        # robomill's loop, compensating with its model on fresh blanks, lowers the error.
+        assert f["after_mean_mm"][0] > 0 and f["after_mean_mm"][0] != f["before_mean_mm"][0]
         assert 0 < f["after_mean_mm"][1] < f["before_mean_mm"][1]
     assert (tmp_path / "o" / "xiong2020" / "reproduce.png").stat().st_size > 1000
     md = (tmp_path / "o" / "xiong2020" / "reproduce.md").read_text()
@@ -210,3 +213,29 @@ def test_xiong2020_on_two_seeds_through_the_cli(tmp_path):
     # Seeds are worlds of their own: the two differ.
     a, b = (r["figures"]["before_mean_mm"][0] for r in doc["seeds"])
     assert a != b
+
+
+def test_a_semi_finished_blank_without_effects_is_the_part_files_allowance():
+    # With no effect acting, the semi-finishing pass (planned 0.3 mm out) leaves the design
+    # plus the part file's radial depth, to the envelope's accuracy; a finishing cut from
+    # it leaves what the same cut of a fresh blank leaves. With the world's cutting force
+    # and compliance the pass is pushed off the material and leaves more.
+    from dataclasses import replace
+
+    from compensation.sim.cut import machine, semi_finished
+    from compensation.sim.world import load_world
+
+    part, cell, prog = _cell_and_program(ROOT / "samples" / "papers" / "xiong2020" / "cell.toml")
+    world = load_world(ROOT / "samples" / "papers" / "xiong2020" / "world.toml", part)
+    bare = replace(world, effects=())
+    semi = semi_finished(part, cell, bare, 1.0)
+    cut = semi.cut
+    assert cut.mean() > 0.8
+    np.testing.assert_allclose(semi.error[cut], part.cutting.radial_depth, atol=0.01)
+    _, fresh = machine(part, prog, [], world.dexels)
+    _, recut = machine(part, prog, [], world.dexels, stock=semi)
+    below = fresh.error < semi.error
+    assert below.mean() > 0.8
+    np.testing.assert_allclose(recut.error[below], fresh.error[below], atol=1e-9)
+    pushed = semi_finished(part, cell, world, 1.0)
+    assert np.median(pushed.error[cut] - semi.error[cut]) > 0.02

@@ -5,15 +5,19 @@ in the same worlds.
 Per seed: the world of the paper folder with the seed's noise and the seed's draw of the
 arm's kinematic calibration error (joint zero offsets and link lengths, normal with the
 settings' standard deviations: robots of the class in the calibration state the settings
-state, one robot per seed), then
+state, one robot per seed), and the blank semi-finished by that arm
+(:func:`compensation.sim.cut.semi_finished`, the settings' depth): every finishing cut
+starts from it. Then
 
 - the paper's method as published: the nominal path fitted to the design's 20 x 10
   targets, the cut, 175 probed points in the datum frame, the deterministic surface split
-  off with the plain (randomisation) Moran test, mirrored about the design surface, one
-  compensated cut;
+  off with the plain (randomisation) Moran test, mirrored about the design surface, and
+  the compensated path recutting the same part in its clamping (what the first cut left
+  is the stock: the paper's 0 to 0.5 mm compensation depth);
 - robomill's default method: ``robomill loop`` (its default three compensations, the
   floor's repeat cuts) with the paper folder's model, whose arm compliance comes from a
-  load test in the simulated cell (:mod:`compensation.sim.loadtest`), as a user gets it.
+  load test in the simulated cell (:mod:`compensation.sim.loadtest`), as a user gets it;
+  its compensated paths cut fresh blanks (the loop learns for the next parts).
 
 Both start from the same first cut (the same seed) and their first compensated cuts draw
 the same noise. The figures are the paper's: mean and max |e| at the probed points,
@@ -34,6 +38,7 @@ __all__ = ["SETTINGS", "run_seed", "seeded_world"]
 SETTINGS = {
     "calibration_offsets_mrad": (0.0, 5.0, "mrad"),
     "calibration_lengths_mm": (0.0, 5.0, "mm"),
+    "semi_finish_depth_mm": (0.0, 4.0, "mm"),
     "compensations": (1, 1, "(cuts)"),
     "loop_iterations": (1, 10, "(cuts)"),
     "floor_runs": (0, 20, "(cuts)"),
@@ -114,7 +119,7 @@ def _stats(m) -> tuple[float, float]:
     return float(e.mean()), float(e.max())
 
 
-def _paper_method(part, cell, world, nominal, program, ik0):
+def _paper_method(part, cell, world, nominal, program, ik0, stock):
     """(measurement before, after, the truth at the feature points before, after, the true
     mean |e| after) of the paper's method: the plain Moran test's deterministic surface
     mirrored once."""
@@ -125,7 +130,7 @@ def _paper_method(part, cell, world, nominal, program, ik0):
     from metrology.moran import inverse_distance_weights
     from metrology.report import measure
 
-    sim0 = simulate(part, cell, world, program, seed=world.seed)
+    sim0 = simulate(part, cell, world, program, seed=world.seed, stock=stock)
     m0 = measure(part, sim0.points)
     ok = m0.valid
     dec = decompose(
@@ -137,7 +142,9 @@ def _paper_method(part, cell, world, nominal, program, ik0):
     )
     region = ((m0.u[ok].min(), m0.u[ok].max()), (m0.v[ok].min(), m0.v[ok].max()))
     _, program1, _ = compensated_program(part, cell, dec.field, nominal, ik0, region=region)
-    sim1 = simulate(part, cell, world, program1, seed=world.seed + 1)
+    # The compensation cut recuts the part just measured, in the same clamping (its Table
+    # 1: 0 to 0.5 mm of depth, what the first cut left).
+    sim1 = simulate(part, cell, world, program1, seed=world.seed + 1, stock=sim0.cut)
     m1 = measure(part, sim1.points)
     f0, f1 = sim0.cut.error_at(FEATURE_POINTS), sim1.cut.error_at(FEATURE_POINTS)
     return m0, m1, f0, f1, sim1.error_stats()["mean_abs_mm"]
@@ -171,7 +178,11 @@ def run_seed(paper, seed: int) -> dict:
     )
     nominal = plan_tool_path(part, grid=(20, 10), check_grid=NOMINAL_CHECK_GRID)
     program, ik0 = path_program(cell, nominal.cl)
-    m0, m1, f0, f1, true_after = _paper_method(part, cell, world, nominal, program, ik0)
+    from compensation.sim.cut import semi_finished
+
+    # The blank semi-finished by the same arm (its seed's noise apart from the cuts').
+    semi = semi_finished(part, cell, world, s["semi_finish_depth_mm"], seed=world.seed + 500)
+    m0, m1, f0, f1, true_after = _paper_method(part, cell, world, nominal, program, ik0, semi)
     model, lt = _load_tested(load_model(paper.files["model"]), cell, world, program, s, seed)
     loop = closed_loop(
         part,
@@ -180,6 +191,7 @@ def run_seed(paper, seed: int) -> dict:
         int(s["loop_iterations"]),
         floor_runs=int(s["floor_runs"]),
         model=model,
+        stock=semi,
     )
     its = loop.iterations
     first, one, last = its[0], its[min(1, len(its) - 1)], its[-1]

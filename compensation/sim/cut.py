@@ -10,7 +10,7 @@ frame. The method: docs/methods/worlds.md.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ from robotprog.cell import Cell
 from robotprog.execution import Execution, History, execute
 from robotprog.program import nominal_program
 
-__all__ = ["Probing", "Simulation", "machine", "simulate", "write_simulation"]
+__all__ = ["Probing", "Simulation", "machine", "semi_finished", "simulate", "write_simulation"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,11 +112,17 @@ def _axis_lines(part: Part, grid_u, grid_v, lines: int, points: int):
 
 
 def machine(
-    part: Part, program, effects, dexels, history: History | None = None
+    part: Part, program, effects, dexels, history: History | None = None, stock=None
 ) -> tuple[Execution, CutResult]:
     """Execute ``program`` under ``effects`` (after ``history``) and simulate the cut of a
-    fresh blank on a ``dexels`` (n_u, n_v) grid: (execution, cut)."""
-    run = execute(program, part, effects, history=history)
+    fresh blank on a ``dexels`` (n_u, n_v) grid, or with ``stock`` (an earlier cut on the
+    same grid) the recut of the surface it left, in the same clamping: (execution, cut)."""
+    if stock is not None and (stock.u.size, stock.v.size) != tuple(dexels):
+        raise ValueError(
+            f"a recut needs the earlier cut on the same dexel grid {tuple(dexels)}, "
+            f"got {(stock.u.size, stock.v.size)}"
+        )
+    run = execute(program, part, effects, history=history, stock=stock)
     T = run.T_part_tool
     cut = simulate_cut(
         part.surface,
@@ -125,9 +131,28 @@ def machine(
         run.radius,
         part.tool.flute_length,
         grid=tuple(dexels),
-        allowance=part.cutting.radial_depth,
+        allowance=part.cutting.radial_depth if stock is None else stock.error,
     )
     return run, cut
+
+
+def semi_finished(part: Part, cell: Cell, world: World, depth: float, seed: int | None = None):
+    """The stock a finishing cut meets when the same arm semi-finished the blank (a
+    :class:`cam.cutsim.CutResult` for ``simulate(..., stock=)``): a blank ``depth`` mm
+    plus the part file's radial depth above the design, cut ``depth`` deep along the
+    nominal path planned the radial depth out (for a cutter that much larger), under the
+    world's effects (its noise from ``seed``, default the world's). What the arm's
+    repeatable errors and its deflection leave in that pass, the finishing cut meets: its
+    depth then is the part file's only where the semi-finishing pass cut true."""
+    from cam.plan import plan_tool_path
+    from robotprog.program import NOMINAL_CHECK_GRID, path_program
+
+    a = part.cutting.radial_depth
+    out = replace(part, tool=replace(part.tool, diameter=part.tool.diameter + 2 * a))
+    program, _ = path_program(cell, plan_tool_path(out, check_grid=NOMINAL_CHECK_GRID).cl)
+    blank = replace(part, cutting=replace(part.cutting, radial_depth=a + depth))
+    w = world if seed is None else reseeded(world, seed)
+    return machine(blank, program, [e.effect for e in w.effects], w.dexels)[1]
 
 
 def simulate(
@@ -140,20 +165,24 @@ def simulate(
     history: History | None = None,
     t0: float = 0.0,
     probing: Probing | None = None,
+    stock: CutResult | None = None,
 ):
     """Machine a fresh blank of ``part`` in ``cell`` under ``world`` with ``program``
     (default: the nominal path's) and probe it. ``seed`` replaces the world's seed, so
     the same world machines another part: the repeatable effects stay, the noise changes.
     ``history``: what the cell did before (heat, the cutter's wear; default cold and new);
     ``t0``: the first probing's time stamp, s; ``probing``: lines along the rulings and a
-    second probing of the datums beyond the world's plan. Returns a :class:`Simulation`."""
+    second probing of the datums beyond the world's plan; ``stock``: an earlier cut of
+    this blank (its :attr:`Simulation.cut`), which this one recuts in the same clamping
+    (the material that cut left is the allowance, per dexel and for the cutting force).
+    Returns a :class:`Simulation`."""
     if seed is not None:
         world = reseeded(world, seed)
     if program is None:
         program = nominal_program(part, cell)
     probing = probing or Probing()
     effects = [w.effect for w in world.effects]
-    run, cut = machine(part, program, effects, world.dexels, history)
+    run, cut = machine(part, program, effects, world.dexels, history, stock)
     # Contact points of the probing plan on the machined surface (the error field between
     # dexels is bilinear), and on the datum planes; world frame for the tracker.
     u, v = sampling_grid(part.surface, *world.plan)

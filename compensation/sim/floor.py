@@ -58,13 +58,14 @@ def non_repeatable_floor(
 
 
 def repeat_cuts(
-    part: Part, cell: Cell, world: World, program, runs: int, seed: int
+    part: Part, cell: Cell, world: World, program, runs: int, seed: int, stock=None
 ) -> list[tuple[Simulation, Measurement]]:
     """[(simulation, measurement)] of ``program`` cut under the ``runs`` seeds from
-    ``seed`` on, each measured with at most :data:`COMPENSATION_PATCHES` patches."""
+    ``seed`` on, each measured with at most :data:`COMPENSATION_PATCHES` patches; each
+    blank from ``stock`` (:func:`compensation.sim.cut.simulate`) when given."""
     out = []
     for k in range(runs):
-        sim = simulate(part, cell, world, program, seed=seed + k)
+        sim = simulate(part, cell, world, program, seed=seed + k, stock=stock)
         out.append((sim, measure(part, sim.points, max_patches=COMPENSATION_PATCHES)))
     return out
 

@@ -154,12 +154,12 @@ class _Repeats:
     shared_info: dict = field(default_factory=dict)
 
 
-def _repeats(part, cell, world, program, floor_runs, noise, say) -> _Repeats:
+def _repeats(part, cell, world, program, floor_runs, noise, say, stock=None) -> _Repeats:
     """Cut ``program`` ``floor_runs`` times (none below 2): the floor and the cut's noise."""
     if floor_runs < 2:
         return _Repeats(noise=noise)
     say("non-repeatable floor")
-    cuts = repeat_cuts(part, cell, world, program, floor_runs, 10_000)
+    cuts = repeat_cuts(part, cell, world, program, floor_runs, 10_000, stock)
     rms_machining, rms_frame = floor_of(part, cuts)
     # The floor's parts are repeat cuts: they show the noise shared along the rulings
     # and, beyond what is stated, the spread of the rigid parts (the noise scale).
@@ -170,9 +170,9 @@ def _repeats(part, cell, world, program, floor_runs, noise, say) -> _Repeats:
     return _Repeats(rms_machining, rms_frame, noise, scale, scale_dof, shared, shared_info)
 
 
-def _cut(part, cell, world, program, k, max_patches, rep: _Repeats) -> Iteration:
+def _cut(part, cell, world, program, k, max_patches, rep: _Repeats, stock=None) -> Iteration:
     """Cut ``program`` under the world's seed + k, measure it: the loop's iteration k."""
-    sim = simulate(part, cell, world, program, seed=world.seed + k)
+    sim = simulate(part, cell, world, program, seed=world.seed + k, stock=stock)
     m = measure(part, sim.points, max_patches=max_patches)
     st = sim.error_stats()
     return Iteration(
@@ -283,6 +283,7 @@ def closed_loop(
     progress=None,
     program_fn=None,
     model=None,
+    stock=None,
 ) -> LoopResult:
     """Run the loop: the nominal cut, then up to ``iterations`` compensated ones; it stops
     early when a compensated cut measures worse than the one before, or when both
@@ -306,7 +307,11 @@ def closed_loop(
     mirrored as measured. A model's ``PathRepeatability`` enters the frame-free tests as
     noise. Either way the field's rigid-motion part passes a Kalman filter first
     (:func:`compensation.sim.kalman.rigid_filter`), so that one part's frame error and
-    wander are not mirrored into the next part whole."""
+    wander are not mirrored into the next part whole.
+
+    ``stock`` (a :class:`cam.cutsim.CutResult`, e.g.
+    :func:`compensation.sim.cut.semi_finished`): every blank, the floor's too, comes to the
+    finishing cut so, instead of exactly the part file's radial depth above the design."""
     say = progress or (lambda _msg: None)
     nominal = plan_tool_path(part, check_grid=NOMINAL_CHECK_GRID)
     program, ik0 = path_program(cell, nominal.cl)
@@ -328,11 +333,11 @@ def closed_loop(
         noise = CutNoise(plans.prediction(program).execution, model.path_noise)
     elif floor_runs >= 2:
         noise = CutNoise(execute(program, part, []))
-    rep = _repeats(part, cell, world, program, floor_runs, noise, say)
+    rep = _repeats(part, cell, world, program, floor_runs, noise, say, stock)
     path, its, prior, applied = nominal, [], None, np.inf
     for k in range(iterations + 1):
         say(f"iteration {k}: cut and probe")
-        its.append(_cut(part, cell, world, program, k, max_patches, rep))
+        its.append(_cut(part, cell, world, program, k, max_patches, rep, stock))
         if k == iterations:
             break
         stop = _stop(its, applied)
