@@ -125,9 +125,10 @@ def select_effects(part, cell, points, model: Model, *, max_steps: int = SELECT_
     removal does not raise the model's BIC (the data do not need it once the new one is
     in). When nothing more is proposed, each added effect is tried against its rivals
     (:func:`swap_rivals`) where it was proposed and in the ranking of the model without
-    it (the effects added since may have taken up what it stood for): a rival that in its
-    place lowers the BIC the most is added, the effect dropped and the backward check
-    made again, and the steps go on from there. Stops at the floor, when nothing is
+    it (the effects added since may have taken up what it stood for), alone or with one of
+    the first candidates of the model with the rival in its place beside it
+    (:func:`_best_swap`): what lowers the BIC the most is added, the effect dropped and the
+    backward check made again, and the steps go on from there. Stops at the floor, when nothing is
     proposed and no swap helps, when the proposal was dropped before, or after
     ``max_steps`` additions (and as many swaps). Returns the path as a :class:`Refit`
     (``added``: "NAME" or "drop NAME" per step; ``rivals`` from both rankings)."""
