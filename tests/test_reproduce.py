@@ -172,11 +172,16 @@ def test_the_load_test_recovers_the_worlds_compliance_inside_its_interval():
 
 
 def _quick_paper(tmp_path: Path) -> Path:
-    """The xiong2020 paper file with a short loop (one compensation, no floor runs): the
-    test's copy, its setup files absolute."""
+    """The xiong2020 paper file with a short loop (one compensation, no floor runs, a small
+    load test) and its world on a dexel grid of half the density each way: the test's
+    copy, its setup files absolute."""
     text = XIONG.read_text()
-    for rel in ("../../xiong2020-blade/part.toml", "cell.toml", "world.toml", "model.toml"):
+    world = (XIONG.parent / "world.toml").read_text()
+    world = world.replace("[sampling]\n", "[sampling]\ndexels_u = 100\ndexels_v = 15\n")
+    (tmp_path / "world.toml").write_text(world)
+    for rel in ("../../xiong2020-blade/part.toml", "cell.toml", "model.toml"):
         text = text.replace(f'"{rel}"', f'"{(XIONG.parent / rel).resolve()}"')
+    text = text.replace('"world.toml"', f'"{tmp_path / "world.toml"}"')
     text = text.replace("loop_iterations = 3", "loop_iterations = 1")
     text = text.replace("floor_runs = 4", "floor_runs = 0")
     text = text.replace("load_test_poses = 12", "load_test_poses = 6")
@@ -203,6 +208,10 @@ def test_xiong2020_on_two_seeds_through_the_cli(tmp_path):
         # Both methods cut the same first part (the same seed): the same "before".
         assert f["before_mean_mm"][0] == pytest.approx(f["before_mean_mm"][1])
         assert f["before_max_mm"][0] == pytest.approx(f["before_max_mm"][1])
+        # The calibration error is fitted: the paper's mean error before, on an undercut
+        # part (the fit's root to about 1 um).
+        assert f["calibration_fit_reached"][0]
+        assert f["before_mean_mm"][0] == pytest.approx(0.3555, abs=2e-3)
         # The paper's compensation cut happened (a recut in situ changes the surface);
         # robomill's loop, compensating with its model on fresh blanks, lowers the error.
         assert f["after_mean_mm"][0] > 0 and f["after_mean_mm"][0] != f["before_mean_mm"][0]

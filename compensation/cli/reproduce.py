@@ -68,7 +68,7 @@ def reproduce(paper, seeds, jobs, out_dir):
         label = f"{s['label']}{' (' + s['unit'] + ')' if s['unit'] else ''}"
         click.echo(
             f"  {label[:44]:44s} {paper_fig:>8s} {cells[0]:>24s} {cells[1]:>24s} {ratio:>6s}"
-            f"{'' if s['reproduced'] else '  not reproduced'}"
+            f"{'  (fitted)' if s['fitted'] else '' if s['reproduced'] else '  not reproduced'}"
         )
     said: dict[str, int] = {}
     for row in rep.rows:

@@ -29,7 +29,7 @@ _TOP = {
     "settings",
     "figure",
 }
-_FIGURE = {"key", "label", "value", "unit", "source", "holds"}
+_FIGURE = {"key", "label", "value", "unit", "source", "holds", "fitted"}
 _SEEDS = (1, 10000, "(seeds)", False, False, True)
 
 
@@ -38,7 +38,8 @@ class Figure:
     """A figure the paper publishes: ``key`` (what the reproduction reports it under),
     ``label``, the published ``value`` in ``unit`` (a number), or for a stated qualitative
     result ``holds`` (True: the paper says it happens) with ``value`` None; ``source``:
-    where in the paper."""
+    where in the paper; ``fitted``: the world is fitted to it (what the paper leaves open
+    is set by it), so it is no test of the reproduction."""
 
     key: str
     label: str
@@ -46,6 +47,7 @@ class Figure:
     unit: str
     source: str
     holds: bool | None = None
+    fitted: bool = False
 
 
 @dataclass(frozen=True)
@@ -152,6 +154,14 @@ def load_paper(path: str | Path) -> Paper:
                 "needs a value (a published number) or holds (a stated result), not both",
                 line_of_key(text, "figure", None, i),
             )
+        fitted = t.get("fitted", False)
+        if not isinstance(fitted, bool):
+            raise InputFileError(
+                path,
+                f"figure[{i}].fitted",
+                "must be true or false",
+                line_of_key(text, "figure", "fitted", i),
+            )
         if "holds" in t:
             if not isinstance(t["holds"], bool):
                 raise InputFileError(
@@ -160,9 +170,9 @@ def load_paper(path: str | Path) -> Paper:
                     "must be true or false",
                     line_of_key(text, "figure", "holds", i),
                 )
-            figures.append(Figure(key, label, None, unit, src, t["holds"]))
+            figures.append(Figure(key, label, None, unit, src, t["holds"], fitted))
         else:
             spec = (-1e12, 1e12, unit or "(unitless)", False, False, False)
             value = check_number(path, text, "figure", "value", t["value"], spec, i)
-            figures.append(Figure(key, label, float(value), unit, src))
+            figures.append(Figure(key, label, float(value), unit, src, None, fitted))
     return Paper(name, title, source, method, int(seeds), files, settings, tuple(figures), path)

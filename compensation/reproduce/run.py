@@ -71,7 +71,8 @@ def summarise(paper: Paper, rows: list[dict]) -> list[dict]:
     result, each method's (mean, lo, hi), the ratio robomill / paper's method of the
     means, and whether the paper's method here reproduces the paper (within
     :data:`REPRODUCED_REL` of a value; a stated result holding in at least half the
-    seeds, or failing in at least half where the paper says it fails)."""
+    seeds, or failing in at least half where the paper says it fails); ``fitted`` where
+    the world was fitted to the figure (no test then)."""
     out = []
     for f in paper.figures:
         got = [r["figures"].get(f.key, (None, None)) for r in rows if "figures" in r]
@@ -95,6 +96,7 @@ def summarise(paper: Paper, rows: list[dict]) -> list[dict]:
                 "robomill": mill,
                 "ratio": ratio,
                 "reproduced": ok,
+                "fitted": f.fitted,
                 "seeds": sum(g[0] is not None for g in got),
             }
         )
@@ -219,7 +221,7 @@ def markdown(rep: Reproduction) -> str:
             f"| {s['label'].replace('|', chr(92) + '|')} | {_fmt(s['paper'], s['unit'])} | "
             f"{_fmt_interval(s['paper_method'], s['unit'], claim)} | "
             f"{_fmt_interval(s['robomill'], s['unit'], claim)} | {ratio} | "
-            f"{'yes' if s['reproduced'] else 'no'} | {s['source']} |"
+            f"{'fitted' if s['fitted'] else 'yes' if s['reproduced'] else 'no'} | {s['source']} |"
         )
     said: dict[str, list[int]] = {}
     for r in rep.rows:

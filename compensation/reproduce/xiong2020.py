@@ -2,10 +2,13 @@
 plain mirror compensation of the blade on a Motoman MH80, beside robomill's closed loop
 in the same worlds.
 
-Per seed: the world of the paper folder with the seed's noise and the seed's draw of the
-arm's kinematic calibration error (joint zero offsets and link lengths, normal with the
-settings' standard deviations: robots of the class in the calibration state the settings
-state, one robot per seed), and the blank semi-finished by that arm
+Per seed: the world of the paper folder with the seed's noise; the arm's kinematic
+calibration error, the seed's draw of a direction (joint zero offsets and link lengths,
+normal with the settings' standard deviations) scaled and signed so that the first cut
+has the paper's mean error before compensation and is undercut, as the paper's was
+(:func:`fit_calibration`: the paper says nothing of its robot's calibration, so its
+figure before compensation is the fit's target and its figures after compensation test
+the rest); and the blank semi-finished by that arm
 (:func:`compensation.sim.cut.semi_finished`, the settings' depth): every finishing cut
 starts from it. Then
 
@@ -28,17 +31,27 @@ compensation, as the paper) and, besides, its last.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from cam.errors import InputFileError, line_of_key
 
-__all__ = ["SETTINGS", "run_seed", "seeded_world"]
+__all__ = [
+    "SETTINGS",
+    "Calibration",
+    "fit_calibration",
+    "run_seed",
+    "seeded_world",
+    "with_calibration",
+]
 
 # settings key: (lower, upper, unit); the paper's values are in its paper.toml
 SETTINGS = {
     "calibration_offsets_mrad": (0.0, 5.0, "mrad"),
     "calibration_lengths_mm": (0.0, 5.0, "mm"),
     "semi_finish_depth_mm": (0.0, 4.0, "mm"),
+    "fit_before_mean_mm": (0.0, 5.0, "mm"),
     "compensations": (1, 1, "(cuts)"),
     "loop_iterations": (1, 10, "(cuts)"),
     "floor_runs": (0, 20, "(cuts)"),
@@ -76,24 +89,92 @@ def _settings(paper) -> dict:
     return out
 
 
+def with_calibration(world, offsets: np.ndarray, lengths: np.ndarray):
+    """``world`` with hidden joint zero offsets (6,) rad and link-length errors (6,) mm."""
+    from dataclasses import replace
+
+    from compensation.effects.library import JointZeroOffsets, LinkLengthErrors
+    from compensation.sim.world import WorldEffect
+
+    kin = (
+        WorldEffect(
+            JointZeroOffsets(**{f"d{i + 1}": float(x) for i, x in enumerate(offsets)}), True
+        ),
+        WorldEffect(
+            LinkLengthErrors(**{f"l{i + 1}": float(x) for i, x in enumerate(lengths)}), True
+        ),
+    )
+    return replace(world, effects=(*world.effects, *kin))
+
+
 def seeded_world(world, seed: int, offsets_mrad: float, lengths_mm: float):
     """``world`` with master seed ``seed`` and, added as hidden effects, the seed's draw of
     joint zero offsets N(0, ``offsets_mrad``) and link-length errors N(0, ``lengths_mm``)
     (numpy default_rng([seed, 2020]))."""
-    from dataclasses import replace
+    from compensation.sim.world import reseeded
 
-    from compensation.effects.library import JointZeroOffsets, LinkLengthErrors
-    from compensation.sim.world import WorldEffect, reseeded
+    d, L = _direction(seed, offsets_mrad, lengths_mm)
+    return with_calibration(reseeded(world, seed), d, L)
 
+
+def _direction(seed: int, offsets_mrad: float, lengths_mm: float):
     rng = np.random.default_rng([seed, 2020])
-    d = rng.normal(0.0, offsets_mrad * 1e-3, 6)
-    L = rng.normal(0.0, lengths_mm, 6)
-    w = reseeded(world, seed)
-    kin = (
-        WorldEffect(JointZeroOffsets(**{f"d{i + 1}": float(x) for i, x in enumerate(d)}), True),
-        WorldEffect(LinkLengthErrors(**{f"l{i + 1}": float(x) for i, x in enumerate(L)}), True),
-    )
-    return replace(w, effects=(*w.effects, *kin))
+    return rng.normal(0.0, offsets_mrad * 1e-3, 6), rng.normal(0.0, lengths_mm, 6)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The seed's calibration error after the fit: offsets (6,) rad, lengths (6,) mm, the
+    scale and sign applied to the seed's draw, the first cut's measured mean |e| and
+    signed mean there (mm), the cuts the fit made, whether it reached its target."""
+
+    offsets: np.ndarray
+    lengths: np.ndarray
+    scale: float
+    mean_abs: float
+    mean_signed: float
+    cuts: int
+    reached: bool
+
+
+def fit_calibration(part, cell, world, program, seed: int, s: dict, semi_depth: float):
+    """The seed's draw of calibration error (its direction, :func:`seeded_world`) scaled so
+    that the first cut, measured as the paper measured it, has the paper's mean |e| before
+    compensation (``s["fit_before_mean_mm"]``), its sign chosen so that the part is
+    undercut (material left), as the paper's was (its largest overcut -0.045 mm). A
+    one-variable root (Brent's method, to 1 um) over first cuts of a semi-finished blank,
+    each with the seed's noise. ``world``: reseeded, without calibration error."""
+    from scipy.optimize import brentq
+
+    from compensation.sim.cut import semi_finished, simulate
+    from metrology.report import measure
+
+    d, L = _direction(seed, s["calibration_offsets_mrad"], s["calibration_lengths_mm"])
+    target = float(s["fit_before_mean_mm"])
+    seen: dict[float, tuple[float, float]] = {}
+
+    def first(a: float) -> tuple[float, float]:
+        if a not in seen:
+            w = with_calibration(world, a * d, a * L)
+            semi = semi_finished(part, cell, w, semi_depth, seed=w.seed + 500)
+            m = measure(part, simulate(part, cell, w, program, seed=w.seed, stock=semi).points)
+            e = m.error[m.valid]
+            seen[a] = (float(np.abs(e).mean()), float(e.mean()))
+        return seen[a]
+
+    sign = 1.0 if first(1.0)[1] >= first(-1.0)[1] else -1.0
+    lo, hi = 0.0, sign
+    for _ in range(8):
+        if first(hi)[0] >= target:
+            break
+        lo, hi = hi, 2.0 * hi
+    reached = first(hi)[0] >= target and first(lo)[0] <= target
+    if reached:
+        a = brentq(lambda x: first(x)[0] - target, lo, hi, xtol=1e-3, rtol=1e-4)
+    else:
+        a = hi if first(hi)[0] < target else lo
+    got = first(a)
+    return Calibration(a * d, a * L, float(a), got[0], got[1], len(seen), bool(reached))
 
 
 def _load_tested(model, cell, world, program, s: dict, seed: int):
@@ -170,16 +251,14 @@ def run_seed(paper, seed: int) -> dict:
     s = _settings(paper)
     part = load_part(paper.files["part"])
     cell = load_cell_for_part(paper.files["cell"], part)
-    world = seeded_world(
-        load_world(paper.files["world"], part),
-        seed,
-        s["calibration_offsets_mrad"],
-        s["calibration_lengths_mm"],
-    )
+    from compensation.sim.cut import semi_finished
+    from compensation.sim.world import reseeded
+
     nominal = plan_tool_path(part, grid=(20, 10), check_grid=NOMINAL_CHECK_GRID)
     program, ik0 = path_program(cell, nominal.cl)
-    from compensation.sim.cut import semi_finished
-
+    bare = reseeded(load_world(paper.files["world"], part), seed)
+    cal = fit_calibration(part, cell, bare, program, seed, s, s["semi_finish_depth_mm"])
+    world = with_calibration(bare, cal.offsets, cal.lengths)
     # The blank semi-finished by the same arm (its seed's noise apart from the cuts').
     semi = semi_finished(part, cell, world, s["semi_finish_depth_mm"], seed=world.seed + 500)
     m0, m1, f0, f1, true_after = _paper_method(part, cell, world, nominal, program, ik0, semi)
@@ -214,4 +293,10 @@ def run_seed(paper, seed: int) -> dict:
         "true_after_mean_mm": (true_after, one.mean_abs),
         "true_after_mean_mm_loop": (None, last.mean_abs),
         "load_test_c2": (None, float(lt.c[1])),
+        "calibration_scale": (cal.scale, cal.scale),
+        "calibration_fit_reached": (cal.reached, cal.reached),
+        "before_min_signed_mm": (
+            float(m0.error[m0.valid].min()),
+            float(first.measurement.error[first.measurement.valid].min()),
+        ),
     }
