@@ -248,3 +248,30 @@ def test_a_semi_finished_blank_without_effects_is_the_part_files_allowance():
     np.testing.assert_allclose(recut.error[below], fresh.error[below], atol=1e-9)
     pushed = semi_finished(part, cell, world, 1.0)
     assert np.median(pushed.error[cut] - semi.error[cut]) > 0.02
+
+
+@pytest.mark.parametrize(
+    "method, extra, needle",
+    [
+        ("nope", "", ":6: method: no reproduction 'nope' (known: xiong2020)"),
+        ("xiong2020", "", "settings.calibration_offsets_mrad: missing"),
+        (
+            "xiong2020",
+            "[settings]\ncalibration_offsets_mrad = -1\n",
+            ":8: settings.calibration_offsets_mrad: must be a number in [0.0, 5.0] mrad",
+        ),
+    ],
+)
+def test_a_bad_method_or_setting_is_one_line_before_any_seed_runs(tmp_path, method, extra, needle):
+    from click.testing import CliRunner
+
+    from compensation.cli import main
+
+    body = HEAD.replace('method = "xiong2020"', f'method = "{method}"') + extra
+    body += '[[figure]]\nkey = "a"\nlabel = "A"\nsource = "T"\nvalue = 1\n'
+    (tmp_path / "paper.toml").write_text(body)
+    out = tmp_path / "o"
+    res = CliRunner().invoke(main, ["reproduce", str(tmp_path / "paper.toml"), "-o", str(out)])
+    assert res.exit_code == 2, res.output
+    assert needle in res.output and "Traceback" not in res.output
+    assert "reproducing" not in res.output and not (out / "t").exists()

@@ -50,9 +50,10 @@ def reproduce(paper, seeds, jobs, out_dir):
     robomill's default method, with their ratio."""
     from compensation.reproduce import find_paper, load_paper
     from compensation.reproduce import reproduce as run
-    from compensation.reproduce.run import write_reproduction
+    from compensation.reproduce.run import check_paper, write_reproduction
 
     p = load_paper(find_paper(paper, PAPERS))
+    check_paper(p)
     n = p.seeds if seeds is None else seeds
     with click.progressbar(length=n, label=f"reproducing {p.name}", show_pos=True) as bar:
         rep = run(p, n, jobs, progress=lambda row: bar.update(1))

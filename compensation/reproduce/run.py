@@ -2,10 +2,11 @@
 paper's method here and robomill's method here (mean and 95 % interval over the seeds),
 their ratio; written as ``reproduce.md``, ``reproduce.json`` and ``reproduce.png``.
 
-A reproduction (:data:`METHODS`) is a module-level function ``run_seed(paper, seed,
-progress) -> {figure key: (paper's method, robomill's)}``: numbers for a published value,
-booleans for a stated result (does it happen in this seed's world?); ``None`` where a
-method has no such figure. Each seed is one job of the batch's worker pool
+A reproduction (:data:`METHODS`) is a module with ``check_settings(paper)`` (raising
+:class:`cam.errors.InputFileError` for a bad ``[settings]``) and ``run_seed(paper, seed)
+-> {figure key: (paper's method, robomill's)}``: numbers for a published value, booleans
+for a stated result (does it happen in this seed's world?); ``None`` where a method has no
+such figure. Each seed is one job of the batch's worker pool
 (:func:`compensation.batch.run_pool`); a seed's worlds are drawn from the seed alone, so a
 seed gives the same figures in whichever process it runs.
 """
@@ -28,6 +29,7 @@ __all__ = [
     "METHODS",
     "REPRODUCED_REL",
     "Reproduction",
+    "check_paper",
     "interval",
     "markdown",
     "reproduce",
@@ -36,9 +38,9 @@ __all__ = [
     "write_reproduction",
 ]
 
-# method name -> "module:function" of its reproduction
+# method name -> the module of its reproduction
 METHODS: dict[str, str] = {
-    "xiong2020": "compensation.reproduce.xiong2020:run_seed",
+    "xiong2020": "compensation.reproduce.xiong2020",
 }
 REPRODUCED_REL = 0.15  # a published value is reproduced when the seeds' mean is this close
 
@@ -119,8 +121,22 @@ class Reproduction:
 
 
 def _runner(method: str):
-    mod, fn = METHODS[method].split(":")
-    return getattr(importlib.import_module(mod), fn)
+    return importlib.import_module(METHODS[method])
+
+
+def check_paper(paper: Paper) -> None:
+    """Refuse (InputFileError naming the field and line) a paper whose ``method`` has no
+    reproduction or whose ``[settings]`` its reproduction does not accept."""
+    from cam.errors import InputFileError, line_of_key
+
+    if paper.method not in METHODS:
+        raise InputFileError(
+            paper.path,
+            "method",
+            f"no reproduction {paper.method!r} (known: {', '.join(sorted(METHODS))})",
+            line_of_key(paper.path.read_text(encoding="utf-8"), "", "method"),
+        )
+    _runner(paper.method).check_settings(paper)
 
 
 def run_one(paper_file: str, seed: int) -> dict:
@@ -136,7 +152,7 @@ def run_one(paper_file: str, seed: int) -> dict:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             paper = load_paper(paper_file)
-            figures = _runner(paper.method)(paper, seed)
+            figures = _runner(paper.method).run_seed(paper, seed)
     except (InputFileError, ValueError, RuntimeError, ArithmeticError) as exc:
         return {"seed": seed, "error": f"{type(exc).__name__}: {exc}"}
     clean = {
@@ -157,14 +173,12 @@ def run_one(paper_file: str, seed: int) -> dict:
 
 def reproduce(paper: Paper, seeds: int | None = None, jobs: int = 1, progress=None) -> Reproduction:
     """Run ``paper``'s reproduction on seeds 0 .. ``seeds`` - 1 (default the paper's) in
-    ``jobs`` worker processes; ``progress(row)`` as each seed ends."""
+    ``jobs`` worker processes; ``progress(row)`` as each seed ends. A paper whose
+    ``method`` is unknown or whose settings its reproduction refuses raises
+    :class:`cam.errors.InputFileError` before any seed runs."""
     from compensation.batch import run_pool
 
-    if paper.method not in METHODS:
-        raise ValueError(
-            f"{paper.path}: method: no reproduction {paper.method!r} "
-            f"(known: {', '.join(sorted(METHODS))})"
-        )
+    check_paper(paper)
     n = paper.seeds if seeds is None else int(seeds)
     tasks = [(str(paper.path), s) for s in range(n)]
     rows: list = [None] * n

@@ -40,6 +40,7 @@ from cam.errors import InputFileError, line_of_key
 __all__ = [
     "SETTINGS",
     "Calibration",
+    "check_settings",
     "fit_calibration",
     "run_seed",
     "seeded_world",
@@ -60,7 +61,9 @@ SETTINGS = {
 }
 
 
-def _settings(paper) -> dict:
+def check_settings(paper) -> dict:
+    """The paper file's ``[settings]`` (:data:`SETTINGS`), checked: InputFileError names
+    the field and line of a missing, unknown or out-of-range one."""
     text = paper.path.read_text(encoding="utf-8")
     out = {}
     for key, (lo, hi, unit) in SETTINGS.items():
@@ -248,7 +251,7 @@ def run_seed(paper, seed: int) -> dict:
     from robotprog.ik import load_cell_for_part
     from robotprog.program import NOMINAL_CHECK_GRID, path_program
 
-    s = _settings(paper)
+    s = check_settings(paper)
     part = load_part(paper.files["part"])
     cell = load_cell_for_part(paper.files["cell"], part)
     from compensation.sim.cut import semi_finished
