@@ -386,7 +386,8 @@ def test_data_files_are_listed_by_kind(data):
         "cylinder-section",
         "broken",
     }
-    assert names["cell"] == {"kr210-flank.toml", "irb2400-holds-part.toml"}
+    # samples/papers/xiong2020/cell.toml: the paper's cell is a cell file like the others
+    assert names["cell"] == {"kr210-flank.toml", "irb2400-holds-part.toml", "cell.toml"}
     assert "default.toml" in names["world"] and "offset.toml" in names["model"]
     assert names["points"] == {"blade.csv", "nan.csv"}
     assert not any(p.suffix == ".urdf" for v in files.values() for p in v)

@@ -46,6 +46,7 @@ URDF = (SAMPLES / "robots" / "kuka-kr210-r3100-2.urdf").read_text()
 MDH = (SAMPLES / "robots" / "kuka-kr6-2.toml").read_text()
 WORLD = (SAMPLES / "worlds" / "default.toml").read_text()
 MODEL = (SAMPLES / "models" / "nominal.toml").read_text()
+PAPER = (SAMPLES / "papers" / "xiong2020" / "paper.toml").read_text()
 
 ROBOT_FILES = ["robots/kr210.toml", "robots/kuka-kr210-r3100-2.urdf"]
 GOOD = {
@@ -55,6 +56,7 @@ GOOD = {
     "model": "models/good.toml",
     "cl": "cl/good.csv",
     "points": "points/good.csv",
+    "paper": "papers/good.toml",
 }
 
 # The cheapest command line of each command on valid inputs (the smallest grids accepted).
@@ -132,6 +134,7 @@ BASE = {
     "track": ["track", "{part}", "--cell", "{cell}", "--world", "{world}", "-o", "{out}"],
     "demo": ["demo", "--part", "{part}", "-o", "{out}"],
     "ui": ["ui", "--part", "{part}", "--port", "0", "-o", "{out}"],
+    "reproduce": ["reproduce", "{paper}", "--seeds", "1", "-o", "{out}"],
 }
 # The inputs each command reads (placeholders of BASE).
 USES = {cmd: [k for k in GOOD if "{" + k + "}" in argv] for cmd, argv in BASE.items()}
@@ -148,6 +151,7 @@ SHORT = {
     "track": "track",
     "demo": "demo",
     "ui": "ui",
+    "reproduce": "reproduce",
 }
 
 CASES: list[dict] = []
@@ -201,7 +205,9 @@ def case(
     use = {k: GOOD[k] for k in USES[cmd]}
     use.update(files or {})
     sup = list(support)
-    if "cell" in use:
+    if "paper" in use:  # a paper file names its set-up files beside it
+        sup += [f for f in PAPER_SETUP if f not in sup]
+    if "cell" in use or "paper" in use:
         sup += [f for f in ROBOT_FILES if f not in sup]
     assert cid not in {c["id"] for c in CASES}, cid
     CASES.append(
@@ -1143,6 +1149,79 @@ def build_models() -> None:
     )
 
 
+# The set-up files a paper file of the corpus names (relative to papers/).
+PAPER_SETUP = ["parts/good.toml", "cells/good.toml", "worlds/small.toml", "models/good.toml"]
+
+
+def build_papers() -> None:
+    """Paper files (``robomill reproduce``): the xiong2020 paper file naming the corpus's
+    good set-up, and bad variants; every case is refused before any seed runs."""
+    good = PAPER
+    for role, rel in (
+        ("part", "../../xiong2020-blade/part.toml"),
+        ("cell", "cell.toml"),
+        ("world", "world.toml"),
+        ("model", "model.toml"),
+    ):
+        new = {"part": "../parts/good.toml", "cell": "../cells/good.toml"}.get(role)
+        new = new or {"world": "../worlds/small.toml", "model": "../models/good.toml"}[role]
+        good = sub(good, f'{role} = "{rel}"', f'{role} = "{new}"')
+    write("papers/good.toml", good)
+    pv: dict[str, tuple[str, list[str]]] = {}
+
+    def add(name, text, field=None):
+        rel = write(f"papers/{name}.toml", text)
+        pv[name] = (rel, [Path(rel).name] + ([field] if field else []))
+
+    fig = '[[figure]]\nkey = "before_mean_mm"'
+    add("unknown-top-key", sub(good, "seeds = 10", "seeds = 10\ncolour = 1"), "colour")
+    add("wrong-format", sub(good, '"robomill-paper"', '"robomill-world"'), "format")
+    add("seeds-zero", sub(good, "seeds = 10", "seeds = 0"), "seeds")
+    add("method-unknown", sub(good, 'method = "xiong2020"', 'method = "nope"'), "method")
+    add(
+        "setup-missing-file",
+        sub(good, '"../cells/good.toml"', '"../cells/nosuch.toml"'),
+        "setup.cell",
+    )
+    add(
+        "setting-out-of-range",
+        sub(good, "compensations = 1", "compensations = 3"),
+        "settings.compensations",
+    )
+    add(
+        "setting-unknown",
+        sub(good, "compensations = 1", "compensations = 1\ncolour = 2"),
+        "settings.colour",
+    )
+    add("setting-missing", drop_line(good, "floor_runs ="), "settings.floor_runs")
+    add("figure-value-text", sub(good, "value = 0.3555", 'value = "a lot"'), "figure[0].value")
+    add(
+        "figure-value-and-holds",
+        sub(good, "value = 0.3555", "value = 0.3555\nholds = true"),
+        "figure[0]",
+    )
+    add("figure-unknown-key", sub(good, fig, fig + "\ncolour = 1"), "figure[0].colour")
+    add(
+        "figure-key-twice",
+        sub(good, 'key = "before_max_mm"', 'key = "before_mean_mm"'),
+        "figure[1].key",
+    )
+    add("figure-fitted-text", sub(good, "fitted = true", 'fitted = "yes"'), "figure[0].fitted")
+    add("no-figures", good[: good.index("[[figure]]")], "figure")
+    for tag, rel in encodings("papers/good.toml", good).items():
+        pv[tag] = (rel, [Path(rel).name])
+    for name, (rel, names) in pv.items():
+        case(f"paper-{name}-reproduce", "reproduce", "refused", names, {"paper": rel})
+    case(
+        "paper-missing-reproduce",
+        "reproduce",
+        "refused",
+        ["nosuch", "known: xiong2020"],
+        argv=["reproduce", "nosuch", "-o", "{out}"],
+        files={},
+    )
+
+
 # ---------------------------------------------------------------------------------------
 def build_cl() -> None:
     text = (SEED / "xiong-cl.csv").read_text()
@@ -1632,6 +1711,9 @@ def build_options() -> None:
     opt("program", "--objective", {"unknown": "speed"})
     opt("track", "--gain", {**bad_float, "huge": "100"})
     opt("track", "--settle", {**bad_float, "huge": "1e12"})
+    bad_int = {"zero": "0", "neg": "-1", "frac": "1.5", "text": "abc", "empty": "", "huge": "1e9"}
+    opt("reproduce", "--seeds", bad_int)
+    opt("reproduce", "--jobs", bad_int)
     opt("track", "--mode", {"unknown": "9dof"})
     opt("ilc", "--iterations", {"zero": "0", "huge": "31", "text": "abc"})
     opt("ilc", "--q-cutoff", {**bad_float, "zero": "0"})
@@ -1731,6 +1813,7 @@ def main() -> None:
     build_cells_and_robots()
     build_worlds()
     build_models()
+    build_papers()
     build_cl()
     build_points()
     build_options()
