@@ -231,8 +231,9 @@ def markdown(rep: Reproduction) -> str:
     for s in rep.summary:
         claim = isinstance(s["paper"], bool)
         ratio = "-" if claim or not np.isfinite(s["ratio"]) else f"{s['ratio']:.3g}"
+        label = s["label"].replace("|", "\\|")  # a bar in a table cell must be escaped
         lines.append(
-            f"| {s['label'].replace('|', chr(92) + '|')} | {_fmt(s['paper'], s['unit'])} | "
+            f"| {label} | {_fmt(s['paper'], s['unit'])} | "
             f"{_fmt_interval(s['paper_method'], s['unit'], claim)} | "
             f"{_fmt_interval(s['robomill'], s['unit'], claim)} | {ratio} | "
             f"{'fitted' if s['fitted'] else 'yes' if s['reproduced'] else 'no'} | {s['source']} |"

@@ -43,7 +43,6 @@ __all__ = [
     "check_settings",
     "fit_calibration",
     "run_seed",
-    "seeded_world",
     "with_calibration",
 ]
 
@@ -110,17 +109,10 @@ def with_calibration(world, offsets: np.ndarray, lengths: np.ndarray):
     return replace(world, effects=(*world.effects, *kin))
 
 
-def seeded_world(world, seed: int, offsets_mrad: float, lengths_mm: float):
-    """``world`` with master seed ``seed`` and, added as hidden effects, the seed's draw of
-    joint zero offsets N(0, ``offsets_mrad``) and link-length errors N(0, ``lengths_mm``)
-    (numpy default_rng([seed, 2020]))."""
-    from compensation.sim.world import reseeded
-
-    d, L = _direction(seed, offsets_mrad, lengths_mm)
-    return with_calibration(reseeded(world, seed), d, L)
-
-
 def _direction(seed: int, offsets_mrad: float, lengths_mm: float):
+    """The seed's draw of a calibration error before the fit's scale: joint zero offsets
+    N(0, ``offsets_mrad``) (6,) rad and link-length errors N(0, ``lengths_mm``) (6,) mm
+    (numpy default_rng([seed, 2020]))."""
     rng = np.random.default_rng([seed, 2020])
     return rng.normal(0.0, offsets_mrad * 1e-3, 6), rng.normal(0.0, lengths_mm, 6)
 
@@ -141,7 +133,7 @@ class Calibration:
 
 
 def fit_calibration(part, cell, world, program, seed: int, s: dict, semi_depth: float):
-    """The seed's draw of calibration error (its direction, :func:`seeded_world`) scaled so
+    """The seed's draw of calibration error (its direction, :func:`_direction`) scaled so
     that the first cut, measured as the paper measured it, has the paper's mean |e| before
     compensation (``s["fit_before_mean_mm"]``), its sign chosen so that the part is
     undercut (material left), as the paper's was (its largest overcut -0.045 mm). A
