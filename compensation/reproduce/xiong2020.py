@@ -121,7 +121,8 @@ def _direction(seed: int, offsets_mrad: float, lengths_mm: float):
 class Calibration:
     """The seed's calibration error after the fit: offsets (6,) rad, lengths (6,) mm, the
     scale and sign applied to the seed's draw, the first cut's measured mean |e| and
-    signed mean there (mm), the cuts the fit made, whether it reached its target."""
+    signed mean there (mm), the cuts the fit made, whether it reached its target, and the
+    blank that arm semi-finished (the stock of every finishing cut)."""
 
     offsets: np.ndarray
     lengths: np.ndarray
@@ -130,6 +131,7 @@ class Calibration:
     mean_signed: float
     cuts: int
     reached: bool
+    stock: object
 
 
 def fit_calibration(part, cell, world, program, seed: int, s: dict, semi_depth: float):
@@ -147,11 +149,12 @@ def fit_calibration(part, cell, world, program, seed: int, s: dict, semi_depth: 
     d, L = _direction(seed, s["calibration_offsets_mrad"], s["calibration_lengths_mm"])
     target = float(s["fit_before_mean_mm"])
     seen: dict[float, tuple[float, float]] = {}
+    stocks: dict[float, object] = {}
 
     def first(a: float) -> tuple[float, float]:
         if a not in seen:
             w = with_calibration(world, a * d, a * L)
-            semi = semi_finished(part, cell, w, semi_depth, seed=w.seed + 500)
+            stocks[a] = semi = semi_finished(part, cell, w, semi_depth, seed=w.seed + 500)
             m = measure(part, simulate(part, cell, w, program, seed=w.seed, stock=semi).points)
             e = m.error[m.valid]
             seen[a] = (float(np.abs(e).mean()), float(e.mean()))
@@ -169,7 +172,7 @@ def fit_calibration(part, cell, world, program, seed: int, s: dict, semi_depth: 
     else:
         a = hi if first(hi)[0] < target else lo
     got = first(a)
-    return Calibration(a * d, a * L, float(a), got[0], got[1], len(seen), bool(reached))
+    return Calibration(a * d, a * L, float(a), got[0], got[1], len(seen), bool(reached), stocks[a])
 
 
 def _load_tested(model, cell, world, program, s: dict, seed: int):
@@ -246,7 +249,6 @@ def run_seed(paper, seed: int) -> dict:
     s = check_settings(paper)
     part = load_part(paper.files["part"])
     cell = load_cell_for_part(paper.files["cell"], part)
-    from compensation.sim.cut import semi_finished
     from compensation.sim.world import reseeded
 
     nominal = plan_tool_path(part, grid=(20, 10), check_grid=NOMINAL_CHECK_GRID)
@@ -254,8 +256,7 @@ def run_seed(paper, seed: int) -> dict:
     bare = reseeded(load_world(paper.files["world"], part), seed)
     cal = fit_calibration(part, cell, bare, program, seed, s, s["semi_finish_depth_mm"])
     world = with_calibration(bare, cal.offsets, cal.lengths)
-    # The blank semi-finished by the same arm (its seed's noise apart from the cuts').
-    semi = semi_finished(part, cell, world, s["semi_finish_depth_mm"], seed=world.seed + 500)
+    semi = cal.stock  # the blank semi-finished by the same arm (its own noise seed)
     m0, m1, f0, f1, true_after = _paper_method(part, cell, world, nominal, program, ik0, semi)
     model, lt = _load_tested(load_model(paper.files["model"]), cell, world, program, s, seed)
     loop = closed_loop(
